@@ -1,0 +1,221 @@
+"""The 2D multi-valley domain (paper §4.1.1; decisions in spec ALGORITHMS.md §1).
+
+A car on the surface h(x, y) = sin(3x) + sin(3y): a two-dimensional mountain car with n × n valleys. Pure,
+jittable and vmappable: `reset(key, params, task)` and `step(key, state, action, params)`, no auto-reset.
+
+Units: positions in radians of the height field, velocities in position units per step. Observations are the raw
+physical state `[x, y, vx, vy]` (float32); the agent scales them to [0, 1] with `env.bounds`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+VALLEY_SPACING = 2.0 * math.pi / 3.0  # period of sin(3p)
+FIRST_CENTRE = -math.pi / 6.0  # valley 0 centre on each axis (paper footnote 2)
+LOW = -math.pi / 2.0  # outer ridge below valley 0 on each axis
+
+# Action table (paper §4.1.1): NW, NE, SW, SE add (±thrust, ±thrust) to (vx, vy).
+ACTIONS = np.array([[-1.0, 1.0], [1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=np.float32)
+ACTION_NAMES = ("NW", "NE", "SW", "SE")
+
+
+@struct.dataclass
+class EnvState:
+    position: jax.Array  # (2,) x, y
+    velocity: jax.Array  # (2,) vx, vy
+    time: jax.Array  # () int32, steps since the episode (or task) began
+    task: jax.Array  # () int32, index into `MultiValley.tasks`; -1 = developmental period
+
+
+@struct.dataclass
+class EnvParams:
+    thrust: float = 0.001  # §4.1.1: each action adds ±0.001 per axis
+    gravity: float = 0.004  # §4.1.1: 0.004 cos(3p) per axis (subtracted, ALGORITHMS.md §1)
+    max_speed: float = 0.07  # §4.1.1: |v| ≤ 0.07 per axis
+    floor_half_width: float = 2.0 * math.pi / 15.0  # footnote 2: floor = centre ± 2π/15
+    goal_speed: float = 0.03  # §4.1.3: task solved when ‖v‖₂ ≤ 0.03 in the target floor
+    max_steps_in_episode: int = 10_000  # §4.1.3: tasks interrupted after 10⁴ steps
+
+
+class MultiValley:
+    """n × n valleys; `n_valleys` is the number per axis (the paper's domain: 2, i.e. 4 valleys).
+
+    An out-of-range action (outside 0..3) cannot raise inside `jit`: it applies no thrust (gravity only) and sets
+    `info["invalid_action"]`. The gymnasium adapter raises a `ValueError` for it instead.
+    """
+
+    n_actions = 4
+    obs_dim = 4
+
+    def __init__(self, n_valleys: int = 2):
+        if not isinstance(n_valleys, int | np.integer) or n_valleys < 1:
+            raise ValueError(f"n_valleys must be a positive integer, got {n_valleys!r}")
+        self.n_valleys = int(n_valleys)
+        self.n_total_valleys = self.n_valleys**2
+        self.low = LOW
+        self.high = LOW + self.n_valleys * VALLEY_SPACING
+        self.centres_1d = np.array(
+            [FIRST_CENTRE + k * VALLEY_SPACING for k in range(self.n_valleys)], dtype=np.float32
+        )
+        # Inner ridges on each axis; valley index per axis = number of ridges strictly below.
+        self.ridges_1d = np.array(
+            [FIRST_CENTRE + (k + 0.5) * VALLEY_SPACING for k in range(self.n_valleys - 1)], dtype=np.float32
+        )
+        self.tasks = np.array(
+            [(i, j) for i in range(self.n_total_valleys) for j in range(self.n_total_valleys) if i != j],
+            dtype=np.int32,
+        ).reshape(-1, 2)
+        self.actions = ACTIONS
+        self.action_names = ACTION_NAMES
+
+    # ----------------------------------------------------------------------------------------------- properties
+    @property
+    def default_params(self) -> EnvParams:
+        return EnvParams()
+
+    @property
+    def n_tasks(self) -> int:
+        return int(self.tasks.shape[0])
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-dimension (low, high) of the observation `[x, y, vx, vy]` for the agent's [0, 1] scaling."""
+        v = EnvParams().max_speed
+        low = np.array([self.low, self.low, -v, -v], dtype=np.float32)
+        high = np.array([self.high, self.high, v, v], dtype=np.float32)
+        return low, high
+
+    def valley_centre(self, valley: jax.Array) -> jax.Array:
+        """(2,) centre of valley index `valley` (= i + n·j)."""
+        valley = jnp.asarray(valley)
+        i = valley % self.n_valleys
+        j = valley // self.n_valleys
+        c = jnp.asarray(self.centres_1d)
+        return jnp.stack([c[i], c[j]], axis=-1)
+
+    def valley_index(self, position: jax.Array) -> jax.Array:
+        """Valley index i + n·j of a position (..., 2); a point exactly on a ridge belongs to the lower valley."""
+        position = jnp.asarray(position)
+        ridges = jnp.asarray(self.ridges_1d)
+        per_axis = jnp.sum(position[..., :, None] > ridges, axis=-1).astype(jnp.int32)
+        return per_axis[..., 0] + self.n_valleys * per_axis[..., 1]
+
+    def in_floor(self, position: jax.Array, valley: jax.Array, params: EnvParams | None = None) -> jax.Array:
+        """Whether `position` (..., 2) lies in the floor (centre ± 2π/15, inclusive) of `valley`."""
+        half = (params or self.default_params).floor_half_width
+        d = jnp.abs(jnp.asarray(position) - self.valley_centre(valley))
+        return jnp.all(d <= half, axis=-1)
+
+    # ----------------------------------------------------------------------------------------------- dynamics
+    def get_obs(self, state: EnvState) -> jax.Array:
+        return jnp.concatenate([state.position, state.velocity]).astype(jnp.float32)
+
+    def reset(self, key: jax.Array, params: EnvParams, task: jax.Array | int = -1) -> tuple[jax.Array, EnvState]:
+        """Developmental mode (task = -1): at rest at the centre of valley 0. Task mode: at rest at a uniformly
+        random point of the start valley's floor."""
+        task = jnp.asarray(task, dtype=jnp.int32)
+        start_valley = jnp.asarray(self.tasks)[jnp.maximum(task, 0), 0]
+        offset = jax.random.uniform(
+            key, (2,), minval=-params.floor_half_width, maxval=params.floor_half_width
+        )
+        centre = self.valley_centre(start_valley)
+        position = jnp.where(task >= 0, centre + offset, self.valley_centre(0))
+        state = EnvState(
+            position=position.astype(jnp.float32),
+            velocity=jnp.zeros(2, jnp.float32),
+            time=jnp.zeros((), jnp.int32),
+            task=task,
+        )
+        return self.get_obs(state), state
+
+    def set_task(self, state: EnvState, task: jax.Array | int) -> EnvState:
+        """Switch to `task` without moving the car; the episode clock restarts."""
+        return state.replace(task=jnp.asarray(task, jnp.int32), time=jnp.zeros((), jnp.int32))
+
+    def physics(
+        self, position: jax.Array, velocity: jax.Array, action: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """One step of the car on (..., 2) arrays; returns (position, velocity, action_valid)."""
+        action = jnp.asarray(action)
+        valid = (action >= 0) & (action < self.n_actions)
+        direction = jnp.asarray(self.actions)[jnp.clip(action, 0, self.n_actions - 1)]
+        direction = jnp.where(valid[..., None], direction, 0.0)
+        # Mountain-car order: velocity from the old position, then position from the new velocity.
+        velocity = velocity + params.thrust * direction - params.gravity * jnp.cos(3.0 * position)
+        velocity = jnp.clip(velocity, -params.max_speed, params.max_speed)
+        position = position + velocity
+        # Inelastic walls at the outer ridges: clip and stop the outward component.
+        hit_low = position < self.low
+        hit_high = position > self.high
+        position = jnp.clip(position, self.low, self.high)
+        velocity = jnp.where((hit_low & (velocity < 0)) | (hit_high & (velocity > 0)), 0.0, velocity)
+        return position, velocity, valid
+
+    def step(
+        self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
+        """One step: returns (obs, state, reward, terminated, truncated, info); never resets."""
+        del key  # the dynamics are deterministic
+        position, velocity, valid = self.physics(state.position, state.velocity, action, params)
+        time = state.time + 1
+        in_task = state.task >= 0
+        target = jnp.asarray(self.tasks)[jnp.maximum(state.task, 0), 1]
+        speed = jnp.sqrt(jnp.sum(velocity**2))
+        solved = self.in_floor(position, target, params) & (speed <= params.goal_speed)
+        terminated = in_task & solved
+        truncated = in_task & ~terminated & (time >= params.max_steps_in_episode)
+        reward = jnp.where(in_task, -1.0, 0.0).astype(jnp.float32)
+        new_state = EnvState(position=position, velocity=velocity, time=time, task=state.task)
+        info = {"invalid_action": ~valid, "valley": self.valley_index(position)}
+        return self.get_obs(new_state), new_state, reward, terminated, truncated, info
+
+    # ----------------------------------------------------------------------------------------------- pictures
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Surface height h(x, y) = sin(3x) + sin(3y) (gravity is its negative gradient, scaled)."""
+        return np.sin(3.0 * x) + np.sin(3.0 * y)
+
+    def render(self, state: EnvState | None = None, params: EnvParams | None = None, ax=None, size=(4.0, 4.0)):
+        """Draw the height field, valley indices and floors (and the car if `state` is given).
+
+        With `ax` draws into it and returns it; without, returns an (H, W, 3) uint8 RGB array.
+        """
+        import matplotlib
+
+        if ax is None:
+            matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+        from matplotlib.patches import Rectangle
+
+        params = params or self.default_params
+        own = ax is None
+        if own:
+            fig, ax = plt.subplots(figsize=size, dpi=80)
+        g = np.linspace(self.low, self.high, 200)
+        xx, yy = np.meshgrid(g, g)
+        ax.contourf(xx, yy, self.height(xx, yy), levels=20, cmap="terrain")
+        half = params.floor_half_width
+        for v in range(self.n_total_valleys):
+            cx, cy = np.asarray(self.valley_centre(v))
+            ax.add_patch(Rectangle((cx - half, cy - half), 2 * half, 2 * half, fill=False, ec="k", lw=1, ls="--"))
+            ax.text(cx, cy, str(v), ha="center", va="center", fontsize=12, weight="bold")
+        if state is not None:
+            p = np.asarray(state.position)
+            ax.plot(p[0], p[1], "o", color="red", ms=8, mec="k")
+        ax.set_xlim(self.low, self.high)
+        ax.set_ylim(self.low, self.high)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        if not own:
+            return ax
+        fig.canvas.draw()
+        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+        plt.close(fig)
+        return rgb
