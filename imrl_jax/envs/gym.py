@@ -1,7 +1,7 @@
 """gymnasium adapters over the pure JAX domains, and their registration.
 
-The adapters wrap the non-resetting functional step, return numpy arrays and Python scalars, validate actions on the
-host (the jitted step cannot raise), and render to an RGB array.
+The adapters wrap the non-resetting functional step, return numpy arrays and Python scalars, validate actions
+on the host (the jitted step cannot raise), and render to an RGB array.
 """
 
 from __future__ import annotations
@@ -17,7 +17,9 @@ from imrl_jax.envs.multivalley import MultiValley
 
 
 class JaxEnvAdapter(gymnasium.Env):
-    """Generic adapter: `env` follows the imrl_jax contract (`reset(key, params, ...)`, `step(key, state, a, p)`).
+    """Generic adapter over any env with `reset(key, params, **reset_kwargs) -> (obs, state)`,
+    `step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)` and
+    `render(state, params) -> (H, W, 3) uint8`.
 
     Subclasses set `self.action_space`, `self.observation_space` and implement `_check_action`.
     """
@@ -26,15 +28,24 @@ class JaxEnvAdapter(gymnasium.Env):
 
     def __init__(self, env, params, render_mode: str | None = None, reset_kwargs: dict | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
+            )
         self.env = env
         self.params = params
         self.render_mode = render_mode
         self._reset_kwargs = dict(reset_kwargs or {})
-        self._reset = jax.jit(lambda k: env.reset(k, params, **self._reset_kwargs))
-        self._step = jax.jit(lambda k, s, a: env.step(k, s, a, params))
+        # `params` is an argument (not a constant) so that assigning `self.params` takes effect without a
+        # recompile; the key is split inside the jitted step so that one step is one dispatch.
+        self._reset = jax.jit(lambda k, p: env.reset(k, p, **self._reset_kwargs))
+
+        def step_and_split(key, state, action, p):
+            key, sub = jax.random.split(key)
+            return key, env.step(sub, state, action, p)
+
+        self._step = jax.jit(step_and_split)
         self._state = None
-        self._key = jax.random.PRNGKey(0)
+        self._key = None  # drawn from `np_random` at the first reset unless a seed is given
 
     def _check_action(self, action) -> Any:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -43,17 +54,21 @@ class JaxEnvAdapter(gymnasium.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
+        elif self._key is None:  # unseeded first reset: gymnasium seeds `np_random` from entropy
+            self._key = jax.random.PRNGKey(int(self.np_random.integers(2**31)))
         self._key, sub = jax.random.split(self._key)
-        obs, self._state = self._reset(sub)
+        obs, self._state = self._reset(sub, self.params)
         return np.asarray(obs, dtype=np.float32), {}
 
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         action = self._check_action(action)
-        self._key, sub = jax.random.split(self._key)
-        obs, self._state, reward, terminated, truncated, info = self._step(sub, self._state, action)
-        info = {k: np.asarray(v).item() if np.asarray(v).ndim == 0 else np.asarray(v) for k, v in info.items()}
+        self._key, (obs, self._state, reward, terminated, truncated, info) = self._step(
+            self._key, self._state, action, self.params
+        )
+        obs, reward, terminated, truncated, info = jax.device_get((obs, reward, terminated, truncated, info))
+        info = {k: (v.item() if np.ndim(v) == 0 else np.asarray(v)) for k, v in info.items()}
         return (
             np.asarray(obs, dtype=np.float32),
             float(reward),
@@ -69,8 +84,8 @@ class JaxEnvAdapter(gymnasium.Env):
 
 
 class MultiValleyGym(JaxEnvAdapter):
-    """`imrl_jax/MultiValley-v0`: kwargs `n_valleys` (per axis, default 2) and `task` (-1 = developmental period,
-    else an index into `env.unwrapped.env.tasks`)."""
+    """`imrl_jax/MultiValley-v0`: kwargs `n_valleys` (per axis, default 2) and `task` (-1 = developmental
+    period, else an index into `env.unwrapped.env.tasks`)."""
 
     def __init__(self, n_valleys: int = 2, task: int = -1, render_mode: str | None = None, **kwargs):
         if kwargs:
@@ -79,8 +94,9 @@ class MultiValleyGym(JaxEnvAdapter):
                 "expected n_valleys, task, render_mode"
             )
         env = MultiValley(n_valleys)
-        if not isinstance(task, int | np.integer) or not -1 <= task < env.n_tasks:
-            raise ValueError(f"task must be -1 (developmental) or an int in [0, {env.n_tasks}), got {task!r}")
+        if isinstance(task, bool) or not isinstance(task, int | np.integer):
+            raise ValueError(f"task must be an int (-1 = developmental), got {task!r}")
+        env.check_task(task)
         self.task = int(task)
         super().__init__(env, env.default_params, render_mode, reset_kwargs={"task": self.task})
         self.action_space = spaces.Discrete(env.n_actions)
@@ -89,7 +105,7 @@ class MultiValleyGym(JaxEnvAdapter):
 
     def _check_action(self, action):
         a = np.asarray(action)
-        if a.ndim != 0 or not np.issubdtype(a.dtype, np.integer):
+        if a.ndim != 0 or a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.integer):
             raise ValueError(f"MultiValley action must be an integer scalar in 0..3, got {action!r}")
         if not 0 <= int(a) < self.env.n_actions:
             raise ValueError(f"MultiValley action must be in 0..3 (NW, NE, SW, SE), got {int(a)}")
@@ -101,3 +117,39 @@ def register_envs() -> None:
     registry = gymnasium.envs.registration.registry
     if "imrl_jax/MultiValley-v0" not in registry:
         gymnasium.register(id="imrl_jax/MultiValley-v0", entry_point="imrl_jax.envs.gym:MultiValleyGym")
+    if "imrl_jax/OctopusArm-v0" not in registry:
+        gymnasium.register(id="imrl_jax/OctopusArm-v0", entry_point="imrl_jax.envs.gym:OctopusArmGym")
+
+
+class OctopusArmGym(JaxEnvAdapter):
+    """`imrl_jax/OctopusArm-v0`: kwargs `action_dim` (3 = the paper's (a1, a2, a3) ∈ [−1, 1]³, or 3·N = the
+    muscle vector in [0, 1]), `n_compartments` (12), `target` (None = developmental period: reward 0, never
+    ends; "A", "B", "C" = the targets of docs/octopus.md; or an (x, y) point). Out-of-box action values are
+    clipped by the simulator; a wrong shape or a NaN raises `ValueError`. Episodes end on reaching the target
+    or are truncated after 1 000 steps (task mode only)."""
+
+    def __init__(self, action_dim: int = 3, n_compartments: int = 12, target=None, render_mode=None, **kwargs):
+        from imrl_jax.envs.octopus import OctopusArm
+
+        if kwargs:
+            raise ValueError(
+                f"unknown keyword argument(s) for OctopusArm-v0: {sorted(kwargs)}; "
+                "expected action_dim, n_compartments, target, render_mode"
+            )
+        env = OctopusArm(n_compartments=n_compartments, action_dim=action_dim)
+        params = env.developmental_params() if target is None else env.task_params(target)
+        super().__init__(env, params, render_mode)
+        self.action_space = spaces.Box(env.action_low, env.action_high, dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (env.obs_dim,), dtype=np.float32)
+
+    def _check_action(self, action):
+        a = np.asarray(action)
+        if a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.number):
+            raise ValueError(
+                f"OctopusArm action must be a real array of shape ({self.env.action_dim},), got {action!r}"
+            )
+        if a.shape != (self.env.action_dim,):
+            raise ValueError(f"OctopusArm action must have shape ({self.env.action_dim},), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"OctopusArm action must be finite, got {a}")
+        return a.astype(np.float32)

@@ -3,8 +3,8 @@
 A car on the surface h(x, y) = sin(3x) + sin(3y): a two-dimensional mountain car with n × n valleys. Pure,
 jittable and vmappable: `reset(key, params, task)` and `step(key, state, action, params)`, no auto-reset.
 
-Units: positions in radians of the height field, velocities in position units per step. Observations are the raw
-physical state `[x, y, vx, vy]` (float32); the agent scales them to [0, 1] with `env.bounds`.
+Units: positions in radians of the height field, velocities in position units per step. Observations are the
+raw physical state `[x, y, vx, vy]` (float32); the agent scales them to [0, 1] with `env.bounds`.
 """
 
 from __future__ import annotations
@@ -47,15 +47,17 @@ class EnvParams:
 class MultiValley:
     """n × n valleys; `n_valleys` is the number per axis (the paper's domain: 2, i.e. 4 valleys).
 
-    An out-of-range action (outside 0..3) cannot raise inside `jit`: it applies no thrust (gravity only) and sets
-    `info["invalid_action"]`. The gymnasium adapter raises a `ValueError` for it instead.
+    An out-of-range action (outside 0..3) cannot raise inside `jit`: it applies no thrust (gravity only) and
+    sets `info["invalid_action"]`. A task index outside [-1, n_tasks) is clamped into the task table inside
+    `jit`. Both raise a `ValueError` when given as concrete Python/numpy integers, and in the gymnasium
+    adapter.
     """
 
     n_actions = 4
     obs_dim = 4
 
     def __init__(self, n_valleys: int = 2):
-        if not isinstance(n_valleys, int | np.integer) or n_valleys < 1:
+        if isinstance(n_valleys, bool) or not isinstance(n_valleys, int | np.integer) or n_valleys < 1:
             raise ValueError(f"n_valleys must be a positive integer, got {n_valleys!r}")
         self.n_valleys = int(n_valleys)
         self.n_total_valleys = self.n_valleys**2
@@ -72,10 +74,12 @@ class MultiValley:
             [(i, j) for i in range(self.n_total_valleys) for j in range(self.n_total_valleys) if i != j],
             dtype=np.int32,
         ).reshape(-1, 2)
+        # At least one row so that jitted lookups stay in bounds when there are no tasks (n_valleys = 1).
+        self._task_table = self.tasks if len(self.tasks) else np.zeros((1, 2), np.int32)
         self.actions = ACTIONS
         self.action_names = ACTION_NAMES
 
-    # ----------------------------------------------------------------------------------------------- properties
+    # ------------------------------------------------------------------------------------------- properties
     @property
     def default_params(self) -> EnvParams:
         return EnvParams()
@@ -86,7 +90,8 @@ class MultiValley:
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per-dimension (low, high) of the observation `[x, y, vx, vy]` for the agent's [0, 1] scaling."""
+        """Per-dimension (low, high) of the observation `[x, y, vx, vy]` for the agent's [0, 1] scaling
+        (velocity bounds from the default `max_speed`)."""
         v = EnvParams().max_speed
         low = np.array([self.low, self.low, -v, -v], dtype=np.float32)
         high = np.array([self.high, self.high, v, v], dtype=np.float32)
@@ -101,7 +106,8 @@ class MultiValley:
         return jnp.stack([c[i], c[j]], axis=-1)
 
     def valley_index(self, position: jax.Array) -> jax.Array:
-        """Valley index i + n·j of a position (..., 2); a point exactly on a ridge belongs to the lower valley."""
+        """Valley index i + n·j of a position (..., 2); a point exactly on a ridge belongs to the lower
+        valley."""
         position = jnp.asarray(position)
         ridges = jnp.asarray(self.ridges_1d)
         per_axis = jnp.sum(position[..., :, None] > ridges, axis=-1).astype(jnp.int32)
@@ -113,15 +119,38 @@ class MultiValley:
         d = jnp.abs(jnp.asarray(position) - self.valley_centre(valley))
         return jnp.all(d <= half, axis=-1)
 
-    # ----------------------------------------------------------------------------------------------- dynamics
-    def get_obs(self, state: EnvState) -> jax.Array:
-        return jnp.concatenate([state.position, state.velocity]).astype(jnp.float32)
+    def check_task(self, task) -> None:
+        """Host-side check of a concrete task index (tracers pass unchecked)."""
+        if isinstance(task, bool) or (isinstance(task, int | np.integer) and not -1 <= task < self.n_tasks):
+            raise ValueError(
+                f"task must be -1 (developmental) or an int in [0, {self.n_tasks}), got {task!r}"
+            )
 
-    def reset(self, key: jax.Array, params: EnvParams, task: jax.Array | int = -1) -> tuple[jax.Array, EnvState]:
-        """Developmental mode (task = -1): at rest at the centre of valley 0. Task mode: at rest at a uniformly
-        random point of the start valley's floor."""
+    def random_actions(self, key: jax.Array, shape: tuple[int, ...] = ()) -> jax.Array:
+        """Uniform random actions (int32, `shape`), 16 per 32-bit random word.
+
+        Equivalent in distribution to `jax.random.randint(key, shape, 0, 4)` (each 2-bit field of a uniform
+        word is uniform and independent of the others) with 1/16 of a random word per action instead of the
+        one or two words of `randint`; drawing actions dominates random-policy rollouts on CPU.
+        """
+        size = math.prod(shape)
+        words = jax.random.bits(key, (-(-size // 16),), jnp.uint32)
+        fields = (words[:, None] >> (2 * jnp.arange(16, dtype=jnp.uint32))) & 3
+        return fields.reshape(-1)[:size].reshape(shape).astype(jnp.int32)
+
+    # ------------------------------------------------------------------------------------------- dynamics
+    def get_obs(self, state: EnvState) -> jax.Array:
+        """(..., 4) float32 observation `[x, y, vx, vy]`."""
+        return jnp.concatenate([state.position, state.velocity], axis=-1).astype(jnp.float32)
+
+    def reset(
+        self, key: jax.Array, params: EnvParams, task: jax.Array | int = -1
+    ) -> tuple[jax.Array, EnvState]:
+        """Developmental mode (task = -1): at rest at the centre of valley 0. Task mode: at rest at a
+        uniformly random point of the start valley's floor."""
+        self.check_task(task)
         task = jnp.asarray(task, dtype=jnp.int32)
-        start_valley = jnp.asarray(self.tasks)[jnp.maximum(task, 0), 0]
+        start_valley = jnp.asarray(self._task_table)[jnp.maximum(task, 0), 0]
         offset = jax.random.uniform(
             key, (2,), minval=-params.floor_half_width, maxval=params.floor_half_width
         )
@@ -137,23 +166,31 @@ class MultiValley:
 
     def set_task(self, state: EnvState, task: jax.Array | int) -> EnvState:
         """Switch to `task` without moving the car; the episode clock restarts."""
+        self.check_task(task)
         return state.replace(task=jnp.asarray(task, jnp.int32), time=jnp.zeros((), jnp.int32))
 
     def physics(
-        self, position: jax.Array, velocity: jax.Array, action: jax.Array, params: EnvParams
+        self, position: jax.Array, velocity: jax.Array, action: jax.Array, params: EnvParams, axis: int = -1
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """One step of the car on (..., 2) arrays; returns (position, velocity, action_valid)."""
-        action = jnp.asarray(action)
+        """One step of the car; returns (position, velocity, action_valid).
+
+        `position`, `velocity`: arrays with the (x, y) components along `axis` (default last, (..., 2);
+        `axis=0` takes the structure-of-arrays layout (2, N), which XLA vectorises better on CPU);
+        `action`: int, the shape of the other axes.
+        """
+        position, velocity, action = jnp.asarray(position), jnp.asarray(velocity), jnp.asarray(action)
         valid = (action >= 0) & (action < self.n_actions)
-        direction = jnp.asarray(self.actions)[jnp.clip(action, 0, self.n_actions - 1)]
-        direction = jnp.where(valid[..., None], direction, 0.0)
+        # The rows of ACTIONS by bit arithmetic (cheaper than a gather): bit 0 = east (+x), bit 1 = south.
+        dx = jnp.where(valid, 2 * (action & 1) - 1, 0)
+        dy = jnp.where(valid, 1 - 2 * ((action >> 1) & 1), 0)
+        direction = jnp.stack([dx, dy], axis=axis).astype(position.dtype)
         # Mountain-car order: velocity from the old position, then position from the new velocity.
         velocity = velocity + params.thrust * direction - params.gravity * jnp.cos(3.0 * position)
         velocity = jnp.clip(velocity, -params.max_speed, params.max_speed)
         position = position + velocity
-        # Inelastic walls at the outer ridges: clip and stop the outward component.
-        hit_low = position < self.low
-        hit_high = position > self.high
+        # Inelastic walls at the outer ridges: clip, and stop the outward component at or beyond a bound.
+        hit_low = position <= self.low
+        hit_high = position >= self.high
         position = jnp.clip(position, self.low, self.high)
         velocity = jnp.where((hit_low & (velocity < 0)) | (hit_high & (velocity > 0)), 0.0, velocity)
         return position, velocity, valid
@@ -163,11 +200,13 @@ class MultiValley:
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
         """One step: returns (obs, state, reward, terminated, truncated, info); never resets."""
         del key  # the dynamics are deterministic
+        if isinstance(action, int | np.integer) and not 0 <= action < self.n_actions:
+            raise ValueError(f"action must be in 0..{self.n_actions - 1} (NW, NE, SW, SE), got {action!r}")
         position, velocity, valid = self.physics(state.position, state.velocity, action, params)
         time = state.time + 1
         in_task = state.task >= 0
-        target = jnp.asarray(self.tasks)[jnp.maximum(state.task, 0), 1]
-        speed = jnp.sqrt(jnp.sum(velocity**2))
+        target = jnp.asarray(self._task_table)[jnp.maximum(state.task, 0), 1]
+        speed = jnp.sqrt(jnp.sum(velocity**2, axis=-1))
         solved = self.in_floor(position, target, params) & (speed <= params.goal_speed)
         terminated = in_task & solved
         truncated = in_task & ~terminated & (time >= params.max_steps_in_episode)
@@ -176,34 +215,41 @@ class MultiValley:
         info = {"invalid_action": ~valid, "valley": self.valley_index(position)}
         return self.get_obs(new_state), new_state, reward, terminated, truncated, info
 
-    # ----------------------------------------------------------------------------------------------- pictures
+    # ------------------------------------------------------------------------------------------- pictures
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Surface height h(x, y) = sin(3x) + sin(3y) (gravity is its negative gradient, scaled)."""
         return np.sin(3.0 * x) + np.sin(3.0 * y)
 
-    def render(self, state: EnvState | None = None, params: EnvParams | None = None, ax=None, size=(4.0, 4.0)):
+    def render(
+        self, state: EnvState | None = None, params: EnvParams | None = None, ax=None, size=(4.0, 4.0)
+    ):
         """Draw the height field, valley indices and floors (and the car if `state` is given).
 
-        With `ax` draws into it and returns it; without, returns an (H, W, 3) uint8 RGB array.
+        With `ax` draws into it and returns it; without, returns an (H, W, 3) uint8 RGB array. The array path
+        uses an off-screen Agg canvas and never touches pyplot's global backend (safe inside notebooks).
         """
-        import matplotlib
-
-        if ax is None:
-            matplotlib.use("Agg", force=False)
-        import matplotlib.pyplot as plt
         from matplotlib.patches import Rectangle
 
         params = params or self.default_params
         own = ax is None
         if own:
-            fig, ax = plt.subplots(figsize=size, dpi=80)
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
+            fig = Figure(figsize=size, dpi=80)
+            canvas = FigureCanvasAgg(fig)
+            ax = fig.add_subplot()
         g = np.linspace(self.low, self.high, 200)
         xx, yy = np.meshgrid(g, g)
         ax.contourf(xx, yy, self.height(xx, yy), levels=20, cmap="terrain")
+        for r in self.ridges_1d:  # valley borders
+            ax.axvline(r, color="k", lw=0.6, ls=":")
+            ax.axhline(r, color="k", lw=0.6, ls=":")
         half = params.floor_half_width
         for v in range(self.n_total_valleys):
             cx, cy = np.asarray(self.valley_centre(v))
-            ax.add_patch(Rectangle((cx - half, cy - half), 2 * half, 2 * half, fill=False, ec="k", lw=1, ls="--"))
+            floor = Rectangle((cx - half, cy - half), 2 * half, 2 * half, fill=False, ec="k", lw=1, ls="--")
+            ax.add_patch(floor)
             ax.text(cx, cy, str(v), ha="center", va="center", fontsize=12, weight="bold")
         if state is not None:
             p = np.asarray(state.position)
@@ -215,7 +261,6 @@ class MultiValley:
         ax.set_ylabel("y")
         if not own:
             return ax
-        fig.canvas.draw()
-        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-        plt.close(fig)
-        return rgb
+        fig.tight_layout()
+        canvas.draw()
+        return np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -1,0 +1,66 @@
+"""Figures 5 and 6 of the paper: the developmental period on the multi-valley, novelty vs prediction error.
+
+    python experiments/fig5_fig6_development.py                 # 10 seeds x 150 000 steps, both motivations
+    python experiments/fig5_fig6_development.py --seeds 4 --steps 60000
+
+Runs (or loads finished runs from results/development/) and writes results/fig5_fig6/{fig5_success.png,
+fig6_explore.png, summary.json}, printing the paper's numbers beside the measured ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from imrl_jax.agents.development import DevelopmentConfig, run_or_load
+from imrl_jax.analysis import figures
+from imrl_jax.analysis.results import write_json
+
+MOTIVATIONS = ("novelty", "prediction_error")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10, as in the paper)")
+    ap.add_argument("--steps", type=int, default=150_000, help="developmental steps (default 150 000)")
+    ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
+    ap.add_argument("--out", default="results/fig5_fig6")
+    ap.add_argument("--runs", default="results/development", help="where the runs are cached")
+    args = ap.parse_args(argv)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = DevelopmentConfig(total_steps=args.steps)
+    results = {}
+    for m in args.motivations:
+        cfg = dataclasses.replace(base, motivation=m)
+        results[m] = run_or_load(cfg, range(args.seeds), root=args.runs)
+
+    figures.plot_success(results, out / "fig5_success.png")
+    figures.plot_explore(results, out / "fig6_explore.png")
+
+    summary = {}
+    print("\nFigure 5 (skill success ratio)            paper    measured")
+    for m, res in results.items():
+        s = figures.success_summary(res)
+        n_skills = res.metrics["n_skills"][:, -1]
+        summary[m] = {**s, "final_skills_per_seed": n_skills.tolist(), "timings": res.timings}
+        print(f"  {m:17s} initial                  {figures.PAPER_INITIAL_SUCCESS:5.2f}    {s['initial']:5.2f}")
+        print(f"  {m:17s} around 1e5 steps         {figures.PAPER_SUCCESS_AT_1E5[m]:5.2f}    {s['at_1e5']:5.2f}")
+        print(f"  {m:17s} skills at the end        {8:5d}    {' '.join(str(int(k)) for k in n_skills)}")
+    print("\nFigure 6 (share of choices that explore, mean over seeds)")
+    for m, res in results.items():
+        x, share = figures.binned_explore_share(res)
+        m_share = np.nanmean(share, axis=0)
+        pick = [i for i in range(len(x)) if x[i] in (5_000, 20_000, 50_000, 100_000, 150_000)]
+        summary[m]["explore_share"] = {int(x[i]): float(m_share[i]) for i in pick}
+        print(f"  {m:17s} " + "  ".join(f"{int(x[i]) // 1000}k: {m_share[i]:.2f}" for i in pick))
+    write_json(out / "summary.json", summary)
+    print(f"\nwrote {out / 'fig5_success.png'}, {out / 'fig6_explore.png'}, {out / 'summary.json'}")
+
+
+if __name__ == "__main__":
+    main()

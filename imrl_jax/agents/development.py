@@ -1,0 +1,585 @@
+"""The developmental period on the multi-valley (paper §3.1, §4.1.2): an intrinsically motivated agent that starts
+with only the exploration option, grows an IFIGE graph, discovers skills with OGAHC every 5 000 steps, and chooses
+between exploring and practising skills by novelty or prediction error.
+
+The loop (spec DESIGN.md):
+
+    carry  = init_agent(keys)                          pytree with a leading seed axis (device)
+    graphs = [IFIGE(...) for each seed]                host objects
+    for chunk:                                         host loop, one line of progress per chunk
+        carry, log = run_chunk(carry, tables)          jit(vmap(lax.scan(agent_step)))
+        graphs[seed].update(log transitions)           IFIGE on the chunk, in order
+        if discovery is due: OGAHC -> skills -> new SkillTable, fresh option slots re-initialised
+        metrics.append(log reduced on device)
+
+One agent step, for one seed (all of it inside the scan):
+  1. if the last option ended: choose an option ε-greedily among those available at s (top-level CMAC);
+  2. the option acts: exploration uniformly at random, a skill ε-greedily on its own CMAC;
+  3. the domain steps; the option's outcome and termination are read off the skill table's clusters;
+  4. a skill learns from its pseudo-reward (one-step Q-learning, lr 1);
+  5. the motivation gives the intrinsic reward of (s, o, s') and stores the transition;
+  6. the top level accumulates the option's discounted intrinsic return and, when the option ends, makes an SMDP
+     Q-learning update of Q(s_start, o).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from imrl_jax.analysis import results as results_io
+from imrl_jax.config import from_dict, to_dict
+from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
+from imrl_jax.envs.scaling import scale
+from imrl_jax.graph.ifige import IFIGE, IFIGEConfig
+from imrl_jax.graph.ogahc import Partition, ogahc
+from imrl_jax.graph.ogahc import skills as ogahc_skills
+from imrl_jax.learn import cmac, options, qlearning
+from imrl_jax.learn.options import OptionConfig, SkillTable
+from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
+from imrl_jax.motivation import base as motivation_base
+from imrl_jax.motivation.novelty import NoveltyConfig
+from imrl_jax.motivation.prediction_error import PredictionErrorConfig
+
+# Metric names with a (seed, window) layout in Results.metrics.
+WINDOW_METRICS = (
+    "success_ratio",
+    "n_successes",
+    "n_failures",
+    "explore_share",
+    "explore_time_share",
+    "n_choices",
+    "intrinsic_reward",
+)
+CHUNK_METRICS = ("n_nodes", "n_clusters", "n_skills")
+
+
+@dataclasses.dataclass(frozen=True)
+class OGAHCConfig:
+    """Skill discovery by OGAHC (paper §4.1.2)."""
+
+    linkage: str = "random_walk"  # §3.2.2: random-walk crossing probability for the multi-valley
+    psi: float | None = None  # §4.1.2: ψ = −0.075; None = the linkage's default in imrl_jax.graph.ogahc
+    period: int = 5_000  # §4.1.2: skill discovery every 5 000 steps
+    min_cluster_size: int = 20  # ALGORITHMS.md §3 [D]: only established clusters make skills and constraints
+
+
+@dataclasses.dataclass(frozen=True)
+class DevelopmentConfig:
+    """The developmental period; defaults are the paper's multi-valley values (ALGORITHMS.md §7)."""
+
+    total_steps: int = 150_000  # §4.1.2 / Fig. 5: 1.5·10⁵ developmental steps
+    motivation: str = "novelty"  # §3.3: "novelty" or "prediction_error"
+    n_valleys: int = 2  # §4.1.1: 2 × 2 valleys
+    chunk_steps: int = 5_000  # steps per jitted chunk; must divide ogahc.period
+    window: int = 1_000  # steps per metric window (must divide chunk_steps)
+    top_resolutions: tuple[int, ...] = (5, 5, 3, 3)  # §4.1.2: top-level policy 5²·3² tiles
+    top_init_value: float = 0.0  # §4.1.2: top-level values initialised to 0
+    capacity_nodes: int = 1024  # static node capacity of the skill table / IFIGE graph
+    capacity_options: int = 32  # static option slots (slot 0 = exploration)
+    snapshot_steps: tuple[int, ...] = (10_000, 30_000, 50_000, 100_000, 150_000)  # for the task phase
+    graph_steps: tuple[int, ...] = (20_000, 30_000, 50_000)  # graphs kept for Fig. 4
+    options: OptionConfig = dataclasses.field(default_factory=OptionConfig)
+    qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)
+    novelty: NoveltyConfig = dataclasses.field(default_factory=NoveltyConfig)
+    prediction_error: PredictionErrorConfig = dataclasses.field(default_factory=PredictionErrorConfig)
+    ifige: IFIGEConfig = dataclasses.field(default_factory=IFIGEConfig)
+    ogahc: OGAHCConfig = dataclasses.field(default_factory=OGAHCConfig)
+
+    def __post_init__(self):
+        motivation_base.get(self.motivation)  # raises for an unknown name
+        for name in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"DevelopmentConfig.{name} must be a positive integer, got {v!r}")
+        if self.ogahc.period % self.chunk_steps:
+            raise ValueError(
+                f"chunk_steps={self.chunk_steps} must divide the discovery period {self.ogahc.period} so that "
+                "options only change between chunks"
+            )
+        if self.chunk_steps % self.window:
+            raise ValueError(f"window={self.window} must divide chunk_steps={self.chunk_steps}")
+        if self.capacity_options < 2:
+            raise ValueError("capacity_options must be >= 2 (slot 0 is the exploration option)")
+
+    @property
+    def motivation_config(self):
+        return self.novelty if self.motivation == "novelty" else self.prediction_error
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> DevelopmentConfig:
+        return from_dict(DevelopmentConfig, data)
+
+
+# ----------------------------------------------------------------------------------------------- device state
+@struct.dataclass
+class AgentState:
+    """Everything one seed carries through the scan (stack along a leading axis for many seeds)."""
+
+    env_state: EnvState
+    s: jax.Array  # (d,) scaled current state
+    cluster: jax.Array  # () int32 cluster of NN(s) in the skill table (−1 before the first discovery)
+    option: jax.Array  # () int32 running option slot
+    need_choice: jax.Array  # () bool, the running option has ended: choose at the next step
+    s_start: jax.Array  # (d,) state where the running option was chosen
+    smdp: SMDPReturn  # discounted intrinsic return of the running option
+    option_cmac: cmac.CMACParams  # offsets of the option codings (one per slot)
+    option_w: jax.Array  # (O, n_actions, tilings, tiles)
+    top_cmac: cmac.CMACParams  # offsets of the top-level coding
+    top_w: jax.Array  # (1, O, tilings, tiles)
+    memory: Any  # the motivation's per-option memories
+    key: jax.Array
+    steps: jax.Array  # () int32 agent steps so far
+
+
+@struct.dataclass
+class StepLog:
+    """Per-step record returned by the scan (transitions for IFIGE and flags for the metrics)."""
+
+    s: jax.Array  # (d,)
+    action: jax.Array  # () int32
+    s_next: jax.Array  # (d,)
+    chose: jax.Array  # () bool, an option was chosen at this step
+    option: jax.Array  # () int32 option executed at this step
+    outcome: jax.Array  # () int32 RUNNING / SUCCESS / FAILURE
+    intrinsic: jax.Array  # () float32
+
+
+class DevelopmentAgent:
+    """The device side of the developmental agent for one config; all methods are pure."""
+
+    def __init__(self, config: DevelopmentConfig):
+        self.config = config
+        self.env = MultiValley(config.n_valleys)
+        self.params: EnvParams = self.env.default_params
+        self.bounds = self.env.bounds
+        self.mechanism = motivation_base.get(config.motivation)
+        self.dim = self.env.obs_dim
+        self._chunk = jax.jit(jax.vmap(self._scan_chunk, in_axes=(0, 0)))
+        self._reset_slots = jax.jit(jax.vmap(self._reset_option_slots, in_axes=(0, 0)))
+
+    # ------------------------------------------------------------------ init
+    def init(self, key: jax.Array) -> AgentState:
+        c = self.config
+        k_opt, k_top, k_env, k_run = jax.random.split(key, 4)
+        o = c.capacity_options
+        option_cmac = cmac.make(k_opt, c.options.resolutions, c.options.n_tilings, n_codings=o)
+        top_cmac = cmac.make(k_top, c.top_resolutions, c.options.n_tilings, n_codings=1)
+        _, env_state = self.env.reset(k_env, self.params, -1)
+        s = scale(self.env.get_obs(env_state), self.bounds)
+        return AgentState(
+            env_state=env_state,
+            s=s,
+            cluster=jnp.asarray(-1, jnp.int32),
+            option=jnp.asarray(options.EXPLORATION, jnp.int32),
+            need_choice=jnp.asarray(True),
+            s_start=s,
+            smdp=qlearning.smdp_start(),
+            option_cmac=option_cmac,
+            option_w=cmac.init_weights(option_cmac, self.env.n_actions, c.options.init_value),
+            top_cmac=top_cmac,
+            top_w=cmac.init_weights(top_cmac, o, c.top_init_value),
+            memory=self.mechanism.init(o, self.dim, c.motivation_config),
+            key=k_run,
+            steps=jnp.asarray(0, jnp.int32),
+        )
+
+    def init_batch(self, seeds: Sequence[int]) -> AgentState:
+        keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+        return jax.vmap(self.init)(keys)
+
+    # ------------------------------------------------------------------ one step
+    def agent_step(self, st: AgentState, table: SkillTable) -> tuple[AgentState, StepLog]:
+        c = self.config
+        q = c.qlearning
+        k_next, k_choice, k_rand, k_eps, k_beta, k_mem = jax.random.split(st.key, 6)
+
+        # 1. Choose an option where the last one ended (ε-greedy among the available ones).
+        avail = options.available_in_cluster(table, st.cluster)
+        q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, 0)
+        chosen = qlearning.epsilon_greedy(k_choice, q_top, q.epsilon, avail)
+        option = jnp.where(st.need_choice, chosen, st.option)
+        s_start = jnp.where(st.need_choice, st.s, st.s_start)
+        smdp = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), qlearning.smdp_start(), st.smdp)
+
+        # 2. The option acts.
+        is_skill = option != options.EXPLORATION
+        q_opt = cmac.q_values(st.option_cmac, st.option_w, st.s, option)
+        skill_action = qlearning.epsilon_greedy(k_eps, q_opt, q.epsilon)
+        random_action = jax.random.randint(k_rand, (), 0, self.env.n_actions, jnp.int32)
+        action = jnp.where(is_skill, skill_action, random_action)
+
+        # 3. The domain steps.
+        obs, env_state, _, _, _, _ = self.env.step(k_next, st.env_state, action, self.params)
+        s_next = scale(obs, self.bounds)
+        cluster_next = options.nearest_cluster(table, s_next)
+        outcome = options.outcome_in_cluster(table, option, cluster_next)
+        ended = options.terminates_in_cluster(table, option, cluster_next, k_beta, c.options.beta)
+
+        # 4. The skill learns from its pseudo-reward (the exploration option learns nothing).
+        r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
+        q_opt_next = cmac.q_values(st.option_cmac, st.option_w, s_next, option)
+        y_o = qlearning.one_step_target(r_o, q_opt_next, ended, q.gamma)
+        option_w = cmac.update(
+            st.option_cmac, st.option_w, st.s, action, y_o, jnp.where(is_skill, q.lr, 0.0), option
+        )
+
+        # 5. Intrinsic reward of the transition under the executing option, then store it.
+        r_i = self.mechanism.reward(st.memory, option, st.s, s_next, c.motivation_config)
+        memory = self.mechanism.insert(st.memory, option, st.s, s_next, k_mem, c.motivation_config)
+
+        # 6. Top level: SMDP Q-learning when the option ends (the developmental period never terminates).
+        smdp = qlearning.smdp_accumulate(smdp, r_i, q.gamma)
+        avail_next = options.available_in_cluster(table, cluster_next)
+        q_top_next = cmac.q_values(st.top_cmac, st.top_w, s_next, 0)
+        y_top = qlearning.smdp_target(smdp, q_top_next, False, avail_next)
+        top_w = cmac.update(st.top_cmac, st.top_w, s_start, option, y_top, jnp.where(ended, q.lr, 0.0), 0)
+
+        new = st.replace(
+            env_state=env_state,
+            s=s_next,
+            cluster=cluster_next,
+            option=option,
+            need_choice=ended,
+            s_start=s_start,
+            smdp=smdp,
+            option_w=option_w,
+            top_w=top_w,
+            memory=memory,
+            key=k_next,
+            steps=st.steps + 1,
+        )
+        log = StepLog(
+            s=st.s, action=action, s_next=s_next, chose=st.need_choice, option=option, outcome=outcome,
+            intrinsic=r_i,
+        )
+        return new, log
+
+    def _scan_chunk(self, st: AgentState, table: SkillTable):
+        c = self.config
+        st, log = jax.lax.scan(lambda carry, _: self.agent_step(carry, table), st, None, length=c.chunk_steps)
+        return st, (log.s, log.action, log.s_next), self._reduce(log)
+
+    def _reduce(self, log: StepLog) -> dict[str, jax.Array]:
+        """Per-window sums of the step flags, reduced on device: (n_windows,) or (n_windows, O)."""
+        c = self.config
+        w = c.window
+        n_win = c.chunk_steps // w
+
+        def win(x):
+            return x.reshape((n_win, w) + x.shape[1:]).sum(axis=1)
+
+        onehot = jax.nn.one_hot(log.option, c.capacity_options, dtype=jnp.int32)
+        success = (log.outcome == options.SUCCESS).astype(jnp.int32)
+        failure = (log.outcome == options.FAILURE).astype(jnp.int32)
+        chose = log.chose.astype(jnp.int32)
+        explore = (log.option == options.EXPLORATION).astype(jnp.int32)
+        return {
+            "successes": win(onehot * success[:, None]),
+            "failures": win(onehot * failure[:, None]),
+            "choices": win(onehot * chose[:, None]),
+            "explore_steps": win(explore),
+            "intrinsic": win(log.intrinsic),
+        }
+
+    # ------------------------------------------------------------------ installing skills
+    def _reset_option_slots(self, st: AgentState, fresh: jax.Array) -> AgentState:
+        """Re-initialise the values and memories of option slots marked in `fresh` (O,) bool; force a new
+        option choice (the skill table changed under the running option)."""
+        c = self.config
+        init_o = c.options.init_value / c.options.n_tilings
+        init_t = c.top_init_value / c.options.n_tilings
+        option_w = jnp.where(fresh[:, None, None, None], init_o, st.option_w)
+        top_w = jnp.where(fresh[None, :, None, None], init_t, st.top_w)
+        memory = st.memory
+        for slot in range(c.capacity_options):  # static loop: a handful of masked resets, only between chunks
+            reset = self.mechanism.reset_option(memory, slot)
+            memory = jax.tree.map(lambda a, b, f=fresh[slot]: jnp.where(f, a, b), reset, memory)
+        return st.replace(option_w=option_w, top_w=top_w, memory=memory, need_choice=jnp.ones_like(st.need_choice))
+
+    def run_chunk(self, st: AgentState, tables: SkillTable):
+        return self._chunk(st, tables)
+
+    def reset_slots(self, st: AgentState, fresh: np.ndarray) -> AgentState:
+        return self._reset_slots(st, jnp.asarray(fresh, bool))
+
+
+# ----------------------------------------------------------------------------------------------- host loop
+@dataclasses.dataclass
+class Results:
+    """What `run_development` returns. metrics[name] has shape (n_seeds, n_windows) for window metrics (steps
+    at `steps`) and (n_seeds, n_chunks) for chunk metrics (steps at `chunk_steps`)."""
+
+    config: DevelopmentConfig
+    seeds: list[int]
+    steps: np.ndarray
+    chunk_steps: np.ndarray
+    metrics: dict[str, np.ndarray]
+    per_skill: dict[str, np.ndarray]  # successes/failures (n_seeds, n_windows, O) by option slot
+    graphs: dict[int, list[dict[str, np.ndarray]]]  # step -> per-seed {nodes, counts, labels, valley}
+    final_skills: list[list[tuple[int, int]]]
+    timings: dict[str, float]
+    folder: Path | None = None
+
+
+def _label_valleys(env: MultiValley, nodes_scaled: np.ndarray) -> np.ndarray:
+    low, high = env.bounds
+    raw = low + nodes_scaled * (high - low)
+    return np.asarray(env.valley_index(jnp.asarray(raw[:, :2])))
+
+
+def _graph_record(env, graph, partition) -> dict[str, np.ndarray]:
+    coo = graph.counts.tocoo()
+    return {
+        "nodes": graph.nodes.astype(np.float32),
+        "edges": np.stack([coo.row, coo.col]).astype(np.int32),
+        "edge_counts": coo.data.astype(np.float32),
+        "labels": (partition.labels if partition is not None else np.full(graph.n_nodes, -1)).astype(np.int32),
+        "valley": _label_valleys(env, graph.nodes).astype(np.int32),
+    }
+
+
+def discover(
+    graph, previous: Partition | None, config: DevelopmentConfig
+) -> tuple[Partition, list[tuple[int, int]]]:
+    """OGAHC on one seed's graph, constrained by its previous partition; returns (partition, skills)."""
+    oc = config.ogahc
+    partition = ogahc(
+        graph, oc.linkage, psi=oc.psi, previous=previous, zeta=config.ifige.zeta,
+        min_cluster_size=oc.min_cluster_size,
+    )
+    return partition, ogahc_skills(partition, graph)
+
+
+def run_development(
+    config: DevelopmentConfig,
+    seeds: Sequence[int] = (0,),
+    out: str | Path | None = None,
+    progress: bool = True,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> Results:
+    """Run the developmental period for every seed (vmapped) and return its metrics.
+
+    out: a folder for config.json, metrics.npz and the snapshots (snapshot_<step>.npz) — written atomically.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must not be empty")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {seeds}")
+    c = config
+    agent = DevelopmentAgent(c)
+    env = agent.env
+    n = len(seeds)
+    n_chunks = -(-c.total_steps // c.chunk_steps)
+    if n_chunks * c.chunk_steps != c.total_steps:
+        raise ValueError(f"total_steps={c.total_steps} must be a multiple of chunk_steps={c.chunk_steps}")
+    folder = Path(out) if out is not None else None
+
+    t0 = time.perf_counter()
+    carry = agent.init_batch(seeds)
+    tables = options.stack([SkillTable.empty(c.capacity_nodes, c.capacity_options, agent.dim)] * n)
+    graphs = [
+        IFIGE(agent.dim, c.ifige.alpha, c.ifige.zeta, c.ifige.n_exemplars, capacity=c.capacity_nodes,
+              n_actions=env.n_actions)
+        for _ in seeds
+    ]
+    partitions: list[Partition | None] = [None] * n
+    slots: list[dict[tuple[int, int], int]] = [{} for _ in seeds]
+    skill_lists: list[list[tuple[int, int]]] = [[] for _ in seeds]
+    win_sums: dict[str, list[np.ndarray]] = {}
+    chunk_vals: dict[str, list[list[int]]] = {k: [] for k in CHUNK_METRICS}
+    graphs_kept: dict[int, list[dict[str, np.ndarray]]] = {}
+    timings = {"compile_s": 0.0, "chunks_s": 0.0, "ifige_s": 0.0, "ogahc_s": 0.0}
+
+    for chunk in range(n_chunks):
+        tc = time.perf_counter()
+        carry, (s, a, s2), sums = agent.run_chunk(carry, tables)
+        jax.block_until_ready(sums)
+        dt = time.perf_counter() - tc
+        timings["compile_s" if chunk == 0 else "chunks_s"] += dt
+        steps_done = (chunk + 1) * c.chunk_steps
+        for k, v in jax.device_get(sums).items():
+            win_sums.setdefault(k, []).append(np.asarray(v))
+
+        ti = time.perf_counter()
+        s, a, s2 = (np.asarray(x) for x in (s, a, s2))
+        for i, g in enumerate(graphs):
+            g.update(s[i], a[i], s2[i])
+        timings["ifige_s"] += time.perf_counter() - ti
+
+        if steps_done % c.ogahc.period == 0:
+            to = time.perf_counter()
+            new_tables = []
+            fresh = np.zeros((n, c.capacity_options), bool)
+            for i, g in enumerate(graphs):
+                graph = g.transition_graph()
+                if graph.n_nodes < 2:
+                    new_tables.append(jax.tree.map(lambda x, i=i: x[i], tables))
+                    continue
+                partitions[i], skill_lists[i] = discover(graph, partitions[i], c)
+                table, new_slots = options.build(
+                    graph.nodes, partitions[i].labels, skill_lists[i], slots[i], c.capacity_nodes,
+                    c.capacity_options,
+                )
+                fresh[i, options.fresh_slots(slots[i], new_slots)] = True
+                slots[i] = new_slots
+                new_tables.append(table)
+                if steps_done in c.graph_steps:
+                    graphs_kept.setdefault(steps_done, []).append(_graph_record(env, graph, partitions[i]))
+            tables = options.stack(new_tables)
+            carry = agent.reset_slots(carry, fresh)
+            timings["ogahc_s"] += time.perf_counter() - to
+
+        for k in CHUNK_METRICS:
+            if k == "n_nodes":
+                chunk_vals[k].append([g.n_nodes for g in graphs])
+            elif k == "n_clusters":
+                chunk_vals[k].append([p.n_clusters if p is not None else 0 for p in partitions])
+            else:
+                chunk_vals[k].append([len(x) for x in skill_lists])
+
+        if folder is not None and steps_done in c.snapshot_steps:
+            save_snapshot(folder / f"snapshot_{steps_done}.npz", agent, carry, tables, slots, graphs, partitions)
+        if progress:
+            sr = win_sums["successes"][-1][:, :, 1:].sum() / max(
+                1, win_sums["successes"][-1][:, :, 1:].sum() + win_sums["failures"][-1][:, :, 1:].sum()
+            )
+            print(
+                f"[development {c.motivation}] step {steps_done:>7d}/{c.total_steps}  "
+                f"nodes {np.mean(chunk_vals['n_nodes'][-1]):6.1f}  skills {np.mean(chunk_vals['n_skills'][-1]):4.1f}"
+                f"  success {sr:4.2f}  ({time.perf_counter() - t0:6.1f} s)",
+                flush=True,
+            )
+        if callback is not None:
+            callback({"step": steps_done, "carry": carry, "graphs": graphs, "partitions": partitions})
+
+    metrics, per_skill = _metrics(win_sums, chunk_vals, c.window)
+    steps = np.arange(1, metrics["success_ratio"].shape[1] + 1) * c.window
+    chunk_steps = np.arange(1, n_chunks + 1) * c.chunk_steps
+    timings["total_s"] = time.perf_counter() - t0
+    res = Results(
+        config=c, seeds=seeds, steps=steps, chunk_steps=chunk_steps, metrics=metrics, per_skill=per_skill,
+        graphs=graphs_kept, final_skills=skill_lists, timings=timings, folder=folder,
+    )
+    if folder is not None:
+        save_results(res, folder)
+    return res
+
+
+def _metrics(win_sums, chunk_vals, window: int):
+    cat = {k: np.concatenate(v, axis=1) for k, v in win_sums.items()}  # (S, W, ...) per chunk -> all windows
+    succ, fail, choices = cat["successes"], cat["failures"], cat["choices"]
+    ns, nf = succ[:, :, 1:].sum(-1), fail[:, :, 1:].sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        success_ratio = np.where(ns + nf > 0, ns / np.maximum(ns + nf, 1), np.nan)
+        n_choices = choices.sum(-1)
+        explore_share = np.where(n_choices > 0, choices[:, :, 0] / np.maximum(n_choices, 1), np.nan)
+    metrics = {
+        "success_ratio": success_ratio,
+        "n_successes": ns,
+        "n_failures": nf,
+        "explore_share": explore_share,
+        "n_choices": n_choices,
+        "intrinsic_reward": cat["intrinsic"],
+    }
+    metrics["explore_time_share"] = cat["explore_steps"] / window
+    for k, v in chunk_vals.items():
+        metrics[k] = np.asarray(v).T  # (S, n_chunks)
+    per_skill = {"successes": succ, "failures": fail, "choices": choices}
+    return metrics, per_skill
+
+
+def save_results(res: Results, folder: Path) -> None:
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    results_io.write_json(folder / results_io.CONFIG_FILE, {
+        "config": res.config.to_dict(), "seeds": res.seeds, "timings": res.timings,
+        "final_skills": [[list(p) for p in sk] for sk in res.final_skills], "run": results_io.run_info(),
+    })
+    arrays = {f"metric/{k}": v for k, v in res.metrics.items()}
+    arrays.update({f"per_skill/{k}": v for k, v in res.per_skill.items()})
+    arrays["steps"] = res.steps
+    arrays["chunk_steps"] = res.chunk_steps
+    for step, recs in res.graphs.items():
+        for i, rec in enumerate(recs):
+            for k, v in rec.items():
+                arrays[f"graph/{step}/{i}/{k}"] = v
+    results_io.write_npz(folder / results_io.METRICS_FILE, arrays)
+
+
+def save_snapshot(path, agent, carry, tables, slots, graphs, partitions) -> None:
+    """The agent at one step (for the task phase): skill tables, option and top-level values, CMAC offsets, slot
+    map, graphs and partitions — plain arrays with a leading seed axis where they have one."""
+    arrays: dict[str, np.ndarray] = {}
+    host = jax.device_get({
+        "option_w": carry.option_w, "option_offsets": carry.option_cmac.offsets,
+        "top_w": carry.top_w, "top_offsets": carry.top_cmac.offsets,
+    })
+    arrays.update({k: np.asarray(v) for k, v in host.items()})
+    for k, v in jax.device_get(tables.__dict__).items():
+        arrays[f"table/{k}"] = np.asarray(v)
+    for i, (g, p, sl) in enumerate(zip(graphs, partitions, slots, strict=True)):
+        for k, v in g.to_arrays().items():
+            arrays[f"ifige/{i}/{k}"] = v
+        if p is not None:
+            arrays[f"labels/{i}"] = np.asarray(p.labels)
+        arrays[f"slots/{i}"] = np.asarray([[a, b, s] for (a, b), s in sl.items()], np.int32).reshape(-1, 3)
+    arrays["n_seeds"] = np.asarray(len(graphs))
+    results_io.write_npz(path, arrays)
+
+
+def load_snapshot(path) -> dict[str, np.ndarray]:
+    """Read a snapshot written by `run_development` (plain arrays, no pickles)."""
+    return results_io.read_npz(path)
+
+
+def load_results(folder: str | Path) -> Results:
+    """Read a results folder written by `run_development` (plain JSON and npz)."""
+    folder = Path(folder)
+    meta = results_io.read_json(folder / results_io.CONFIG_FILE)
+    arrays = results_io.read_npz(folder / results_io.METRICS_FILE)
+    metrics = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("metric/")}
+    per_skill = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("per_skill/")}
+    graphs: dict[int, list[dict[str, np.ndarray]]] = {}
+    for k, v in arrays.items():
+        if k.startswith("graph/"):
+            _, step, i, name = k.split("/")
+            recs = graphs.setdefault(int(step), [])
+            while len(recs) <= int(i):
+                recs.append({})
+            recs[int(i)][name] = v
+    return Results(
+        config=DevelopmentConfig.from_dict(meta["config"]), seeds=list(meta["seeds"]), steps=arrays["steps"],
+        chunk_steps=arrays["chunk_steps"], metrics=metrics, per_skill=per_skill, graphs=graphs,
+        final_skills=[[tuple(p) for p in sk] for sk in meta["final_skills"]], timings=meta["timings"],
+        folder=folder,
+    )
+
+
+def run_or_load(config: DevelopmentConfig, seeds: Sequence[int], root: str | Path = "results/development",
+                progress: bool = True) -> Results:
+    """Results of (config, seeds) from `root/<config-hash>-s<seeds>/` if finished there, else run and save them."""
+    from imrl_jax.config import config_hash
+
+    seeds = [int(s) for s in seeds]
+    tag = f"{config_hash(config)}-s{seeds[0]}-{seeds[-1]}x{len(seeds)}"
+    folder = Path(root) / tag
+    if results_io.is_finished(folder):
+        res = load_results(folder)
+        if res.seeds == seeds:
+            if progress:
+                print(f"[development {config.motivation}] loaded finished run from {folder}", flush=True)
+            return res
+    return run_development(config, seeds, out=folder, progress=progress)

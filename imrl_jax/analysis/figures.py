@@ -1,0 +1,103 @@
+"""Figures of the developmental period (paper Figs. 5 and 6) from `Results` of `run_development`."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from imrl_jax.analysis.results import mean_sem
+
+MOTIVATION_LABELS = {"novelty": "Novelty", "prediction_error": "Prediction error"}
+PAPER_SUCCESS_AT_1E5 = {"novelty": 0.8, "prediction_error": 0.7}  # paper §4.1.2, Fig. 5
+PAPER_INITIAL_SUCCESS = 0.25  # paper §4.1.2: "approximately 0.25" at first
+
+
+def binned_success_ratio(res, bin_steps: int = 5_000) -> tuple[np.ndarray, np.ndarray]:
+    """Pooled skill success ratio per seed in bins of `bin_steps`: (bin ends (B,), ratios (S, B), NaN where no
+    skill ended in a bin)."""
+    w = int(res.config.window)
+    if bin_steps % w:
+        raise ValueError(f"bin_steps={bin_steps} must be a multiple of the metric window {w}")
+    k = bin_steps // w
+    ns, nf = res.metrics["n_successes"], res.metrics["n_failures"]
+    nb = ns.shape[1] // k
+    s = ns[:, : nb * k].reshape(ns.shape[0], nb, k).sum(-1)
+    f = nf[:, : nb * k].reshape(nf.shape[0], nb, k).sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(s + f > 0, s / np.maximum(s + f, 1), np.nan)
+    return np.arange(1, nb + 1) * bin_steps, ratio
+
+
+def binned_explore_share(res, bin_steps: int = 5_000) -> tuple[np.ndarray, np.ndarray]:
+    """Share of option choices that chose the exploration option, per seed in bins: (bin ends, (S, B))."""
+    w = int(res.config.window)
+    k = bin_steps // w
+    n = res.metrics["n_choices"]
+    explore = np.nan_to_num(res.metrics["explore_share"]) * n
+    nb = n.shape[1] // k
+    e = explore[:, : nb * k].reshape(n.shape[0], nb, k).sum(-1)
+    t = n[:, : nb * k].reshape(n.shape[0], nb, k).sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = np.where(t > 0, e / np.maximum(t, 1), np.nan)
+    return np.arange(1, nb + 1) * bin_steps, share
+
+
+def plot_success(results: Mapping[str, object], path, bin_steps: int = 5_000) -> None:
+    """Fig. 5: mean ± SEM success ratio of the discovered skills over the developmental period."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, res in results.items():
+        x, r = binned_success_ratio(res, bin_steps)
+        m, e = mean_sem(r)
+        ax.plot(x, m, label=MOTIVATION_LABELS.get(name, name))
+        ax.fill_between(x, m - e, m + e, alpha=0.25)
+    ax.set_xlabel("developmental steps")
+    ax.set_ylabel("skill success ratio")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    n = len(next(iter(results.values())).seeds)
+    ax.set_title(f"Success ratio of learned skills (mean ± SEM, {n} seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_explore(results: Mapping[str, object], path, bin_steps: int = 5_000) -> None:
+    """Fig. 6: share of option choices that explore vs practise a skill (mean over seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
+    for ax, (name, res) in zip(axes[0], results.items(), strict=True):
+        x, share = binned_explore_share(res, bin_steps)
+        m = np.nanmean(share, axis=0)
+        ax.plot(x, m, label="Exploration")
+        ax.plot(x, 1 - m, label="Skill learning")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("developmental steps")
+        ax.set_ylabel("share of option choices")
+        ax.set_title(MOTIVATION_LABELS.get(name, name))
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def success_summary(res, bin_steps: int = 5_000) -> dict[str, float]:
+    """Key numbers of Fig. 5 for one motivation: first success ratio with data, ratio around 10⁵ steps, final."""
+    x, r = binned_success_ratio(res, bin_steps)
+    m = np.nanmean(r, axis=0) if np.any(np.isfinite(r)) else np.full(r.shape[1], np.nan)
+    finite = np.flatnonzero(np.isfinite(m))
+    first = float(m[finite[0]]) if finite.size else float("nan")
+    near = (x > 90_000) & (x <= 110_000)
+    at_1e5 = float(np.nanmean(m[near])) if np.any(near & np.isfinite(m)) else float("nan")
+    return {"initial": first, "at_1e5": at_1e5, "final": float(m[finite[-1]]) if finite.size else float("nan")}

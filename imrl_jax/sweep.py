@@ -1,0 +1,121 @@
+"""Sweeps: a grid of configs × seeds from one config file, one results folder per config.
+
+A sweep file (TOML or JSON) names the experiment, the seeds, a base config and a grid; dotted keys reach nested
+configs:
+
+    experiment = "development"
+    seeds = [0, 1, 2, 3]
+    [base]
+    total_steps = 60000
+    [grid]
+    motivation = ["novelty", "prediction_error"]
+    "ogahc.psi" = [-0.075, -0.05]
+
+Every config runs its seeds vmapped in one call and writes `<out>/<experiment>/<config-hash>/`. A config whose
+folder already holds its metrics file is skipped, so a sweep that was interrupted and started again loses nothing
+that had finished (files are written atomically: a killed run never leaves a file that looks finished).
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import time
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from imrl_jax.analysis import results as results_io
+from imrl_jax.config import config_hash
+
+SWEEP_KEYS = {"experiment", "seeds", "base", "grid"}
+
+
+def _set_dotted(d: dict, key: str, value: Any) -> None:
+    parts = key.split(".")
+    for p in parts[:-1]:
+        d = d.setdefault(p, {})
+        if not isinstance(d, dict):
+            raise ValueError(f"sweep key {key!r}: {p!r} is not a nested config")
+    d[parts[-1]] = value
+
+
+def read_sweep(path: str | Path) -> dict[str, Any]:
+    """Parse and check a sweep file (.toml or .json)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"sweep file {path} does not exist")
+    text = path.read_bytes()
+    spec = tomllib.loads(text.decode()) if path.suffix == ".toml" else json.loads(text)
+    unknown = sorted(set(spec) - SWEEP_KEYS)
+    if unknown:
+        raise ValueError(f"unknown sweep key(s) {unknown}; valid keys: {sorted(SWEEP_KEYS)}")
+    if "experiment" not in spec:
+        raise ValueError("a sweep file must name its 'experiment'")
+    seeds = spec.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
+        raise ValueError(f"'seeds' must be a non-empty list of integers, got {seeds!r}")
+    grid = spec.get("grid", {})
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise ValueError(f"grid entry {k!r} must be a non-empty list of values, got {v!r}")
+    return {"experiment": spec["experiment"], "seeds": seeds, "base": spec.get("base", {}), "grid": grid}
+
+
+def expand(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """The grid's configs as nested dicts (base updated by each combination), in a stable order."""
+    keys = sorted(spec["grid"])
+    out = []
+    for values in itertools.product(*(spec["grid"][k] for k in keys)):
+        d = copy.deepcopy(spec["base"])
+        for k, v in zip(keys, values, strict=True):
+            _set_dotted(d, k, v)
+        out.append(d)
+    return out
+
+
+def default_experiments() -> dict[str, tuple[Callable[[dict], Any], Callable[..., Any]]]:
+    """The experiments a sweep file can name: name -> (make_config(dict), run(config, seeds, out=folder))."""
+    from imrl_jax.agents.development import DevelopmentConfig, run_development
+
+    return {
+        "development": (DevelopmentConfig.from_dict,
+                        lambda cfg, seeds, out: run_development(cfg, seeds, out=out, progress=False)),
+    }
+
+
+def run_sweep(
+    spec: dict[str, Any],
+    out: str | Path,
+    experiments: dict[str, tuple[Callable[[dict], Any], Callable[..., Any]]] | None = None,
+    progress: bool = True,
+) -> list[Path]:
+    """Run every config of `spec` not finished yet; returns the config folders in grid order.
+
+    experiments maps a name to (make_config(dict) -> config, run(config, seeds, out=folder));
+    default: `default_experiments()`.
+    """
+    experiments = experiments if experiments is not None else default_experiments()
+    name = spec["experiment"]
+    if name not in experiments:
+        raise ValueError(f"unknown experiment {name!r}; known: {sorted(experiments)}")
+    make_config, run = experiments[name]
+    configs = [make_config(d) for d in expand(spec)]  # validate every config before running any
+    folders = []
+    for i, cfg in enumerate(configs):
+        folder = Path(out) / name / config_hash(cfg)
+        folders.append(folder)
+        if results_io.is_finished(folder):
+            if progress:
+                print(f"[sweep] {i + 1}/{len(configs)} {folder.name}: finished earlier, skipped", flush=True)
+            continue
+        if progress:
+            print(f"[sweep] {i + 1}/{len(configs)} {folder.name}: running {len(spec['seeds'])} seeds", flush=True)
+        t0 = time.perf_counter()
+        run(cfg, spec["seeds"], out=folder)
+        if progress:
+            print(f"[sweep] {i + 1}/{len(configs)} {folder.name}: done in {time.perf_counter() - t0:.1f} s",
+                  flush=True)
+    return folders

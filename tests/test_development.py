@@ -1,0 +1,167 @@
+"""The developmental period end to end, on small budgets."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from imrl_jax.agents.development import (
+    DevelopmentConfig,
+    OGAHCConfig,
+    load_results,
+    load_snapshot,
+    run_development,
+)
+from imrl_jax.sweep import expand, read_sweep, run_sweep
+
+# Small budgets: discovery every 1 000 steps with small clusters, so that skills appear within a few thousand
+# steps; everything else keeps the paper's values.
+TINY = DevelopmentConfig(
+    total_steps=4_000,
+    chunk_steps=1_000,
+    window=500,
+    capacity_nodes=256,
+    capacity_options=48,
+    snapshot_steps=(2_000, 4_000),
+    graph_steps=(2_000,),
+    # A high merge threshold splits valley 0 into several small clusters: skills within a few thousand steps.
+    ogahc=OGAHCConfig(period=1_000, min_cluster_size=5, psi=-0.2),
+)
+
+
+@pytest.fixture(scope="module")
+def novelty_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dev_novelty")
+    return run_development(TINY, seeds=[0, 1], out=out, progress=False)
+
+
+def test_metrics_shapes_and_ranges(novelty_run):
+    res = novelty_run
+    n_win = TINY.total_steps // TINY.window
+    n_chunk = TINY.total_steps // TINY.chunk_steps
+    for name in ("success_ratio", "explore_share", "explore_time_share", "intrinsic_reward", "n_choices"):
+        assert res.metrics[name].shape == (2, n_win), name
+    for name in ("n_skills", "n_nodes", "n_clusters"):
+        assert res.metrics[name].shape == (2, n_chunk), name
+    assert np.array_equal(res.steps, np.arange(1, n_win + 1) * TINY.window)
+    sr = res.metrics["success_ratio"]
+    assert np.all((sr[np.isfinite(sr)] >= 0) & (sr[np.isfinite(sr)] <= 1))
+    es = res.metrics["explore_time_share"]
+    assert np.all((es >= 0) & (es <= 1))
+    # Before the first discovery only the exploration option exists: every choice explores.
+    first = res.metrics["explore_share"][:, : TINY.ogahc.period // TINY.window]
+    assert np.all(first[np.isfinite(first)] == 1.0)
+    # Novelty rewards are bounded: -k <= r <= 0 per step.
+    r = res.metrics["intrinsic_reward"]
+    assert np.all(r <= 0) and np.all(r >= -TINY.novelty.k * TINY.window)
+    # The graph grows monotonically (IFIGE never deletes nodes).
+    assert np.all(np.diff(res.metrics["n_nodes"], axis=1) >= 0)
+
+
+def test_discovery_installs_and_runs_skills(novelty_run):
+    res = novelty_run
+    assert max(len(s) for s in res.final_skills) > 0, "no skill was discovered in the tiny run"
+    assert res.metrics["n_skills"][:, -1].tolist() == [len(s) for s in res.final_skills]
+    # Skills that exist get chosen: some choice went to a slot other than exploration.
+    assert res.per_skill["choices"][:, :, 1:].sum() > 0
+    # Successes and failures are only ever counted for skill slots, never for the exploration option.
+    assert res.per_skill["successes"][:, :, 0].sum() == 0 and res.per_skill["failures"][:, :, 0].sum() == 0
+    # Every skill is a pair of different clusters.
+    for sk in res.final_skills:
+        assert all(a != b for a, b in sk)
+
+
+def test_results_folder_roundtrip_and_snapshots(novelty_run):
+    res = novelty_run
+    loaded = load_results(res.folder)
+    assert loaded.config == TINY
+    for k, v in res.metrics.items():
+        np.testing.assert_array_equal(loaded.metrics[k], v)
+    meta = json.loads((res.folder / "config.json").read_text())
+    assert "jax" in meta["run"] and "git" in meta["run"]
+    snap = load_snapshot(res.folder / "snapshot_4000.npz")
+    assert snap["option_w"].shape[:2] == (2, TINY.capacity_options)
+    assert snap["table/option_valid"].shape == (2, TINY.capacity_options)
+    for i in range(2):
+        n_valid = int(snap["table/option_valid"][i].sum()) - 1  # minus the exploration option
+        assert n_valid == len(res.final_skills[i])
+    assert 2_000 in loaded.graphs and len(loaded.graphs[2_000]) == 2
+
+
+def test_same_seed_twice_and_seed_alone_equals_batch(novelty_run):
+    again = run_development(TINY, seeds=[1], progress=False)
+    for k, v in novelty_run.metrics.items():
+        np.testing.assert_array_equal(again.metrics[k][0], v[1], err_msg=k)
+
+
+def test_prediction_error_motivation_runs():
+    cfg = dataclasses.replace(TINY, motivation="prediction_error", total_steps=2_000, snapshot_steps=())
+    res = run_development(cfg, seeds=[0], progress=False)
+    r = res.metrics["intrinsic_reward"]
+    # r = -1 + tanh(...) lies in [-1, 0) per step.
+    assert np.all(r <= 0) and np.all(r >= -cfg.window)
+    assert res.metrics["n_nodes"][0, -1] > 1
+
+
+def test_bad_config_errors():
+    with pytest.raises(ValueError, match="unknown motivation"):
+        DevelopmentConfig(motivation="curiosity")
+    with pytest.raises(ValueError, match="must divide"):
+        DevelopmentConfig(chunk_steps=3_000)
+    with pytest.raises(ValueError, match="unknown DevelopmentConfig key"):
+        DevelopmentConfig.from_dict({"total_step": 10})
+    with pytest.raises((ValueError, RuntimeError), match="capacity"):
+        run_development(dataclasses.replace(TINY, capacity_nodes=16, snapshot_steps=()), seeds=[0, 1],
+                        progress=False)
+
+
+def test_sweep_resume_equals_uninterrupted(tmp_path):
+    spec_file = tmp_path / "sweep.toml"
+    spec_file.write_text(
+        'experiment = "development"\nseeds = [0]\n[base]\ntotal_steps = 2000\nchunk_steps = 1000\nwindow = 500\n'
+        "capacity_nodes = 256\ncapacity_options = 48\nsnapshot_steps = []\ngraph_steps = []\n"
+        '[base.ogahc]\nperiod = 1000\nmin_cluster_size = 5\npsi = -0.2\n[grid]\nmotivation = ["novelty", "prediction_error"]\n'
+    )
+    spec = read_sweep(spec_file)
+    assert len(expand(spec)) == 2
+
+    # An interrupted sweep: the second config is killed mid-run.
+    calls = []
+
+    def make(d):
+        return DevelopmentConfig.from_dict(d)
+
+    def run_then_die(cfg, seeds, out):
+        calls.append(cfg.motivation)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return run_development(cfg, seeds, out=out, progress=False)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(spec, tmp_path / "a", {"development": (make, run_then_die)}, progress=False)
+    first_folder = sorted((tmp_path / "a" / "development").iterdir())
+    before = {f.name: (f / "metrics.npz").stat().st_mtime_ns for f in first_folder if (f / "metrics.npz").exists()}
+    assert len(before) == 1
+
+    # Started again: the finished config is skipped (not rerun), the other one runs.
+    resumed = run_sweep(spec, tmp_path / "a", progress=False)
+    for f in resumed:
+        if f.name in before:
+            assert (f / "metrics.npz").stat().st_mtime_ns == before[f.name]
+    straight = run_sweep(spec, tmp_path / "b", progress=False)
+    assert [f.name for f in resumed] == [f.name for f in straight]
+    for fa, fb in zip(resumed, straight, strict=True):
+        ra, rb = load_results(fa), load_results(fb)
+        for k in ra.metrics:
+            np.testing.assert_array_equal(ra.metrics[k], rb.metrics[k], err_msg=k)
+
+
+def test_sweep_file_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('experiment = "development"\nseed = [0]\n')
+    with pytest.raises(ValueError, match="unknown sweep key"):
+        read_sweep(bad)
+    bad.write_text('experiment = "development"\n[grid]\nmotivation = "novelty"\n')
+    with pytest.raises(ValueError, match="non-empty list"):
+        read_sweep(bad)
