@@ -236,8 +236,7 @@ class DevelopmentAgent:
         )
 
         # 5. Intrinsic reward of the transition under the executing option, then store it.
-        r_i = self.mechanism.reward(st.memory, option, st.s, s_next, c.motivation_config)
-        memory = self.mechanism.insert(st.memory, option, st.s, s_next, k_mem, c.motivation_config)
+        r_i, memory = self.mechanism.observe(st.memory, option, st.s, s_next, k_mem, c.motivation_config)
 
         # 6. Top level: SMDP Q-learning when the option ends (the developmental period never terminates).
         smdp = qlearning.smdp_accumulate(smdp, r_i, q.gamma)
