@@ -128,11 +128,13 @@ class OctopusArmGym(JaxEnvAdapter):
     clipped by the simulator; a wrong shape or a NaN raises `ValueError`. Episodes end on reaching the target
     or are truncated after 1 000 steps (task mode only)."""
 
-    def __init__(self, action_dim: int = 3, n_compartments: int = 12, target=None, render_mode=None, **kwargs):
+    def __init__(
+        self, action_dim: int = 3, n_compartments: int = 12, target=None, render_mode=None, **kwargs
+    ):
         from imrl_jax.envs.octopus import OctopusArm
 
         if kwargs:
-            raise ValueError(
+            raise TypeError(
                 f"unknown keyword argument(s) for OctopusArm-v0: {sorted(kwargs)}; "
                 "expected action_dim, n_compartments, target, render_mode"
             )
@@ -149,7 +151,9 @@ class OctopusArmGym(JaxEnvAdapter):
                 f"OctopusArm action must be a real array of shape ({self.env.action_dim},), got {action!r}"
             )
         if a.shape != (self.env.action_dim,):
-            raise ValueError(f"OctopusArm action must have shape ({self.env.action_dim},), got shape {a.shape}")
+            raise ValueError(
+                f"OctopusArm action must have shape ({self.env.action_dim},), got shape {a.shape}"
+            )
         if not np.all(np.isfinite(a)):
             raise ValueError(f"OctopusArm action must be finite, got {a}")
         return a.astype(np.float32)
