@@ -1,0 +1,126 @@
+"""CMAC (tile coding) action values over the [0, 1]-scaled state (spec ALGORITHMS.md §5, paper §4.1.2).
+
+One coding per action; `n_tilings` tilings, each shifted by its own uniform random offset per dimension in
+[0, 1/n_d); Q(s, a) is the sum of the `n_tilings` active weights. A batch of `n_codings` independent codings (one
+per option slot, each with its own offsets) lives in one array so the agent indexes it with a traced option id.
+
+Layout (dense tables, no hashing):
+    params.offsets  (n_codings, n_tilings, d) float32
+    weights         (n_codings, n_actions, n_tilings, tiles_per_tiling) float32
+With an offset in [0, 1/n) the shifted coordinate (s + o)·n lies in [0, n + 1), so each dimension needs n + 1
+tiles: (7, 7, 5, 5) gives 8·8·6·6 = 2 304 tiles per tiling, 2 304 × 10 × 4 actions × 4 B = 360 KiB per coding.
+Dense tables have no collisions and need no hash; they fit the memory budget (docs/learn.md).
+
+States outside [0, 1] are clamped into [0, 1] before tiling (the outermost tiles extend to infinity); a NaN state
+lands in tile 0 of every dimension (jitted code cannot raise: validate states on the host).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class CMACParams:
+    """Tile offsets of `n_codings` independent codings; the shape-setting values are static."""
+
+    offsets: jax.Array  # (n_codings, n_tilings, d) float32, in [0, 1/n_d) per dimension
+    resolutions: tuple[int, ...] = struct.field(pytree_node=False)  # tiles per unit interval, per dimension
+    n_tilings: int = struct.field(pytree_node=False)
+
+    @property
+    def n_codings(self) -> int:
+        return int(self.offsets.shape[-3])
+
+    @property
+    def dim(self) -> int:
+        return len(self.resolutions)
+
+    @property
+    def tiles_per_dim(self) -> tuple[int, ...]:
+        return tuple(n + 1 for n in self.resolutions)
+
+    @property
+    def tiles_per_tiling(self) -> int:
+        return math.prod(self.tiles_per_dim)
+
+    @property
+    def strides(self) -> tuple[int, ...]:
+        """Row-major strides that flatten a per-dimension tile index into one index per tiling."""
+        t = self.tiles_per_dim
+        return tuple(math.prod(t[i + 1 :]) for i in range(len(t)))
+
+
+def make(key: jax.Array, resolutions: Sequence[int], n_tilings: int, n_codings: int = 1) -> CMACParams:
+    """Draw the offsets of `n_codings` codings: for tiling t of coding c, offset[c, t, i] ~ U[0, 1/n_i)."""
+    res = tuple(int(n) for n in resolutions)
+    if len(res) == 0 or any(n < 1 for n in res) or any(n != r for n, r in zip(res, resolutions, strict=True)):
+        raise ValueError(f"resolutions must be a non-empty sequence of positive integers, got {resolutions!r}")
+    if int(n_tilings) != n_tilings or n_tilings < 1:
+        raise ValueError(f"n_tilings must be a positive integer, got {n_tilings!r}")
+    if int(n_codings) != n_codings or n_codings < 1:
+        raise ValueError(f"n_codings must be a positive integer, got {n_codings!r}")
+    width = 1.0 / jnp.asarray(res, jnp.float32)
+    u = jax.random.uniform(key, (int(n_codings), int(n_tilings), len(res)), jnp.float32)
+    # u < 1 strictly, so offsets stay strictly below one tile width.
+    return CMACParams(offsets=u * width, resolutions=res, n_tilings=int(n_tilings))
+
+
+def init_weights(params: CMACParams, n_actions: int, init_value: float) -> jax.Array:
+    """Weights (n_codings, n_actions, n_tilings, tiles_per_tiling), each init_value / n_tilings so Q starts at
+    init_value everywhere."""
+    if int(n_actions) != n_actions or n_actions < 1:
+        raise ValueError(f"n_actions must be a positive integer, got {n_actions!r}")
+    shape = (params.n_codings, int(n_actions), params.n_tilings, params.tiles_per_tiling)
+    return jnp.full(shape, init_value / params.n_tilings, jnp.float32)
+
+
+def tile_indices(params: CMACParams, state: jax.Array, coding: jax.Array | int = 0) -> jax.Array:
+    """Flat index of the active tile in each tiling of `coding`: (n_tilings,) int32. `state` is (d,) in [0, 1]."""
+    res = jnp.asarray(params.resolutions, jnp.float32)
+    s = jnp.clip(jnp.asarray(state, jnp.float32), 0.0, 1.0)
+    offsets = params.offsets[coding]  # (n_tilings, d)
+    per_dim = jnp.floor((s[None, :] + offsets) * res[None, :]).astype(jnp.int32)
+    # (s + o)·n < n + 1 in exact arithmetic; the clip guards float rounding and NaN.
+    per_dim = jnp.clip(per_dim, 0, jnp.asarray(params.resolutions, jnp.int32)[None, :])
+    return per_dim @ jnp.asarray(params.strides, jnp.int32)
+
+
+def q_values(params: CMACParams, weights: jax.Array, state: jax.Array, coding: jax.Array | int = 0) -> jax.Array:
+    """Q(state, ·) of `coding`: (n_actions,)."""
+    idx = tile_indices(params, state, coding)
+    # One gather of n_tilings x n_actions weights (indexing weights[coding] first would copy the whole coding).
+    active = weights[coding, :, jnp.arange(params.n_tilings), idx]  # (n_tilings, n_actions)
+    return active.sum(axis=0)
+
+
+def update(
+    params: CMACParams,
+    weights: jax.Array,
+    state: jax.Array,
+    action: jax.Array | int,
+    target: jax.Array | float,
+    lr: jax.Array | float,
+    coding: jax.Array | int = 0,
+) -> jax.Array:
+    """Move Q(state, action) of `coding` toward `target`: every active weight += lr·(target − Q)/n_tilings.
+
+    With lr = 1, Q(state, action) equals `target` afterwards (up to float rounding). Returns the new weights.
+    """
+    idx = tile_indices(params, state, coding)
+    tilings = jnp.arange(params.n_tilings)
+    q = weights[coding, action, tilings, idx].sum()
+    delta = jnp.asarray(lr, jnp.float32) * (jnp.asarray(target, jnp.float32) - q) / params.n_tilings
+    # Each tiling has exactly one active tile, so the scattered indices never collide.
+    return weights.at[coding, action, tilings, idx].add(delta)
+
+
+def nbytes_per_coding(params: CMACParams, n_actions: int, itemsize: int = 4) -> int:
+    """Bytes of one coding's table: tiles_per_tiling × n_tilings × n_actions × itemsize."""
+    return int(params.tiles_per_tiling * params.n_tilings * n_actions * itemsize)
+

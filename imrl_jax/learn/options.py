@@ -1,0 +1,219 @@
+"""Options on the device: the SkillTable, initiation, termination, outcome and pseudo-reward
+(spec DESIGN.md "SkillTable", ALGORITHMS.md §5, paper §3.1 and §4.1.2).
+
+A skill o goes from cluster src[o] to cluster dst[o] of the skill-discovery snapshot. With c(s) the cluster of the
+snapshot node nearest to s (in the [0, 1]-scaled state space):
+    initiation   o may start in s           iff c(s) == src[o]
+    termination  o ends after reaching s'   iff c(s') != src[o]; success iff c(s') == dst[o], failure otherwise
+Option slot 0 is the exploration option: always available, ends with probability β per step, never succeeds or
+fails (outcome RUNNING).
+
+The table is per seed; stack tables along a leading seed axis (`stack`) and vmap the functions over it.
+`build` (host side, numpy) fills a table from a discovery result and keeps an option in its slot while its
+(src, dst) identity persists, so its values and memories stay attached to it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+EXPLORATION = 0  # slot of the exploration option
+
+# Outcome codes of one step of an option.
+RUNNING = 0
+SUCCESS = 1
+FAILURE = 2
+
+
+@struct.dataclass
+class OptionConfig:
+    beta: float = 0.05  # paper §4.1.2: exploration option ends with probability 0.05 per step (octopus: 0.1)
+    step_reward: float = -1.0  # paper §4.1.2: pseudo-reward per step
+    failure_reward: float = -1000.0  # paper §4.1.2: on failure, replacing the −1 (octopus: −100) [D: "replacing"]
+    init_value: float = -100.0  # paper §4.1.2: option value functions initialised to −100
+    resolutions: tuple[int, ...] = (7, 7, 5, 5)  # paper §4.1.2: 7²·5² tiles, higher resolution for x and y
+    n_tilings: int = 10  # paper §4.1.2: 10 independent tilings
+
+
+@struct.dataclass
+class SkillTable:
+    """Snapshot of the skills of one seed. Shapes: N = node capacity, O = option capacity, d = state dim."""
+
+    nodes: jax.Array  # (N, d) float32, snapshot graph nodes in the scaled state space
+    node_cluster: jax.Array  # (N,) int32, cluster id of each node (−1 where invalid)
+    node_valid: jax.Array  # (N,) bool
+    option_src: jax.Array  # (O,) int32, source cluster (−1 for exploration and empty slots)
+    option_dst: jax.Array  # (O,) int32, target cluster (−1 for exploration and empty slots)
+    option_valid: jax.Array  # (O,) bool; slot 0 (exploration) is always valid
+
+    @staticmethod
+    def empty(capacity_nodes: int, capacity_options: int, dim: int) -> SkillTable:
+        """A table with no nodes and only the exploration option."""
+        if capacity_nodes < 1 or capacity_options < 1 or dim < 1:
+            raise ValueError(
+                f"capacities and dim must be positive, got capacity_nodes={capacity_nodes}, "
+                f"capacity_options={capacity_options}, dim={dim}"
+            )
+        return SkillTable(
+            nodes=jnp.zeros((capacity_nodes, dim), jnp.float32),
+            node_cluster=jnp.full((capacity_nodes,), -1, jnp.int32),
+            node_valid=jnp.zeros((capacity_nodes,), bool),
+            option_src=jnp.full((capacity_options,), -1, jnp.int32),
+            option_dst=jnp.full((capacity_options,), -1, jnp.int32),
+            option_valid=jnp.zeros((capacity_options,), bool).at[EXPLORATION].set(True),
+        )
+
+    @property
+    def capacity_nodes(self) -> int:
+        return int(self.nodes.shape[-2])
+
+    @property
+    def capacity_options(self) -> int:
+        return int(self.option_src.shape[-1])
+
+
+def stack(tables: Sequence[SkillTable]) -> SkillTable:
+    """Stack per-seed tables of equal capacities along a new leading seed axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *tables)
+
+
+def nearest_cluster(table: SkillTable, s: jax.Array) -> jax.Array:
+    """Cluster of the valid node nearest to s (d,): () int32; −1 when the table has no nodes."""
+    d2 = jnp.sum((table.nodes - s[None, :]) ** 2, axis=-1)
+    i = jnp.argmin(jnp.where(table.node_valid, d2, jnp.inf))
+    return jnp.where(jnp.any(table.node_valid), table.node_cluster[i], -1)
+
+
+def available_in_cluster(table: SkillTable, cluster: jax.Array) -> jax.Array:
+    """(O,) bool: exploration always; skill o iff valid and src[o] == cluster (never when cluster is −1)."""
+    skills = table.option_valid & (table.option_src == cluster) & (cluster >= 0)
+    return skills.at[EXPLORATION].set(True)
+
+
+def available(table: SkillTable, s: jax.Array) -> jax.Array:
+    """Initiation sets at s (d,): (O,) bool."""
+    return available_in_cluster(table, nearest_cluster(table, s))
+
+
+def outcome_in_cluster(table: SkillTable, o: jax.Array, cluster: jax.Array) -> jax.Array:
+    """Outcome code of skill o after a step that ended in a state of `cluster`; exploration and empty slots
+    give RUNNING (they neither succeed nor fail)."""
+    is_skill = (o != EXPLORATION) & table.option_valid[o]
+    left = cluster != table.option_src[o]
+    code = jnp.where(cluster == table.option_dst[o], SUCCESS, FAILURE)
+    return jnp.where(is_skill & left, code, RUNNING).astype(jnp.int32)
+
+
+def outcome(table: SkillTable, o: jax.Array, s_next: jax.Array) -> jax.Array:
+    """RUNNING / SUCCESS / FAILURE for option o after a step to s_next (d,): () int32."""
+    return outcome_in_cluster(table, o, nearest_cluster(table, s_next))
+
+
+def terminates_in_cluster(table: SkillTable, o, cluster, key: jax.Array, beta: float = 0.05) -> jax.Array:
+    """() bool. Exploration: Bernoulli(β). Skill: cluster != src[o]. An empty (invalid) slot ends at once."""
+    explore_ends = jax.random.uniform(key) < beta
+    skill_ends = (cluster != table.option_src[o]) | ~table.option_valid[o]
+    return jnp.where(o == EXPLORATION, explore_ends, skill_ends)
+
+
+def terminates(table: SkillTable, o, s_next: jax.Array, key: jax.Array, beta: float = 0.05) -> jax.Array:
+    """Does option o end after the step to s_next (d,)? () bool (see `terminates_in_cluster`)."""
+    return terminates_in_cluster(table, o, nearest_cluster(table, s_next), key, beta)
+
+
+def pseudo_reward(outcome_code, step_reward: float = -1.0, failure_reward: float = -1000.0) -> jax.Array:
+    """Skill pseudo-reward of one step: `failure_reward` on FAILURE (replacing the step reward), else
+    `step_reward` (paper §4.1.2)."""
+    return jnp.where(outcome_code == FAILURE, failure_reward, step_reward).astype(jnp.float32)
+
+
+# ---------------------------------------------------------------- host side
+
+
+def build(
+    nodes,
+    node_cluster,
+    skills: Sequence[tuple[int, int]],
+    previous_slots: Mapping[tuple[int, int], int] | None = None,
+    capacity_nodes: int = 512,
+    capacity_options: int = 32,
+) -> tuple[SkillTable, dict[tuple[int, int], int]]:
+    """Fill a SkillTable from a discovery snapshot (numpy, host side).
+
+    nodes (n, d) scaled states; node_cluster (n,) int cluster ids ≥ 0; skills: (src, dst) cluster pairs.
+    previous_slots maps (src, dst) -> slot from the last build: a skill that is still there keeps its slot; new
+    skills take the lowest free slots ≥ 1; slots of vanished skills are freed. Returns (table, slots).
+    Raises ValueError on bad input or when the capacities are too small.
+    """
+    nodes = np.asarray(nodes, dtype=np.float64)
+    node_cluster = np.asarray(node_cluster)
+    if nodes.ndim != 2 or nodes.shape[0] == 0:
+        raise ValueError(f"nodes must have shape (n, d) with n >= 1, got {nodes.shape}")
+    if not np.all(np.isfinite(nodes)):
+        raise ValueError("nodes contain NaN or inf")
+    n, dim = nodes.shape
+    if node_cluster.shape != (n,) or not np.issubdtype(node_cluster.dtype, np.integer):
+        raise ValueError(f"node_cluster must be an integer array of shape ({n},), got {node_cluster.dtype} "
+                         f"{node_cluster.shape}")
+    if np.any(node_cluster < 0):
+        raise ValueError("node_cluster ids must be >= 0")
+    if n > capacity_nodes:
+        raise ValueError(f"{n} nodes exceed capacity_nodes={capacity_nodes}; raise the node capacity")
+    clusters = set(int(c) for c in np.unique(node_cluster))
+    pairs: list[tuple[int, int]] = []
+    for sk in skills:
+        if len(sk) != 2:
+            raise ValueError(f"a skill is a (src, dst) pair, got {sk!r}")
+        src, dst = int(sk[0]), int(sk[1])
+        if src == dst:
+            raise ValueError(f"skill {sk!r}: source and target cluster are the same")
+        if src not in clusters or dst not in clusters:
+            raise ValueError(f"skill {sk!r} names a cluster that no node belongs to (clusters: {sorted(clusters)})")
+        if (src, dst) in pairs:
+            raise ValueError(f"skill {sk!r} listed twice")
+        pairs.append((src, dst))
+    if len(pairs) > capacity_options - 1:
+        raise ValueError(f"{len(pairs)} skills need {len(pairs) + 1} option slots (slot 0 is exploration), "
+                         f"capacity_options={capacity_options}; raise the option capacity")
+
+    previous = dict(previous_slots or {})
+    slots: dict[tuple[int, int], int] = {}
+    for p in pairs:
+        if p in previous:
+            slot = int(previous[p])
+            if not 1 <= slot < capacity_options:
+                raise ValueError(f"previous slot {slot} of skill {p} is outside 1..{capacity_options - 1}")
+            slots[p] = slot
+    taken = set(slots.values())
+    free = (i for i in range(1, capacity_options) if i not in taken)
+    for p in pairs:
+        if p not in slots:
+            slots[p] = next(free)
+
+    node_arr = np.zeros((capacity_nodes, dim), np.float32)
+    node_arr[:n] = nodes
+    cl = np.full((capacity_nodes,), -1, np.int32)
+    cl[:n] = node_cluster
+    nv = np.zeros((capacity_nodes,), bool)
+    nv[:n] = True
+    src = np.full((capacity_options,), -1, np.int32)
+    dst = np.full((capacity_options,), -1, np.int32)
+    ov = np.zeros((capacity_options,), bool)
+    ov[EXPLORATION] = True
+    for (a, b), slot in slots.items():
+        src[slot], dst[slot], ov[slot] = a, b, True
+    table = SkillTable(nodes=jnp.asarray(node_arr), node_cluster=jnp.asarray(cl), node_valid=jnp.asarray(nv),
+                       option_src=jnp.asarray(src), option_dst=jnp.asarray(dst), option_valid=jnp.asarray(ov))
+    return table, slots
+
+
+def fresh_slots(previous_slots: Mapping[tuple[int, int], int] | None,
+                slots: Mapping[tuple[int, int], int]) -> list[int]:
+    """Slots whose occupant is new since `previous_slots` (their values and memories need re-initialising)."""
+    prev = {v: k for k, v in (previous_slots or {}).items()}
+    return sorted(s for k, s in slots.items() if prev.get(s) != k)

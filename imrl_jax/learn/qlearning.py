@@ -1,0 +1,98 @@
+"""One-step and SMDP Q-learning targets and masked ε-greedy choice (spec ALGORITHMS.md §5, paper §4.1.2).
+
+All functions are pure and jittable; masks are boolean arrays over the choices (actions or options).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class QLearningConfig:
+    gamma: float = 0.99  # paper §4.1.2: discount factor
+    epsilon: float = 0.01  # paper §4.1.2: all policies ε-greedy
+    lr: float = 1.0  # paper §4.1.2: learning rate 1 (multi-valley CMACs)
+
+
+def max_available(q: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """max over the available entries of q (..., n); 0 where none is available (treated like a terminal state)."""
+    if mask is None:
+        return jnp.max(q, axis=-1)
+    best = jnp.max(jnp.where(mask, q, -jnp.inf), axis=-1)
+    return jnp.where(jnp.any(mask, axis=-1), best, 0.0)
+
+
+def one_step_target(reward, next_q, terminated, gamma: float, next_mask=None) -> jax.Array:
+    """y = r + γ max_{a' available} Q(s', a'); y = r when `terminated`."""
+    boot = max_available(next_q, next_mask)
+    return jnp.asarray(reward, jnp.float32) + jnp.where(terminated, 0.0, gamma * boot)
+
+
+@struct.dataclass
+class SMDPReturn:
+    """Discounted return of a running option, accumulated one step at a time (fits a `lax.scan` carry).
+
+    ret = Σ_{j<k} γ^j r_{t+j+1}, discount = γ^k, steps = k, after k steps since the option started.
+    """
+
+    ret: jax.Array  # () float32
+    discount: jax.Array  # () float32
+    steps: jax.Array  # () int32
+
+
+def smdp_start() -> SMDPReturn:
+    """The accumulator of an option that has just been chosen (k = 0)."""
+    return SMDPReturn(ret=jnp.zeros((), jnp.float32), discount=jnp.ones((), jnp.float32),
+                      steps=jnp.zeros((), jnp.int32))
+
+
+def smdp_accumulate(acc: SMDPReturn, reward, gamma: float) -> SMDPReturn:
+    """Add the reward of one more step of the running option."""
+    return SMDPReturn(ret=acc.ret + acc.discount * jnp.asarray(reward, jnp.float32),
+                      discount=acc.discount * gamma, steps=acc.steps + 1)
+
+
+def smdp_target(acc: SMDPReturn, next_q, terminated, next_mask=None) -> jax.Array:
+    """y = Σ_{j<k} γ^j r_{t+j+1} + γ^k max_{o' available} Q(s_{t+k}, o'); no bootstrap when `terminated`
+    (the episode ended, not merely the option)."""
+    boot = max_available(next_q, next_mask)
+    return acc.ret + jnp.where(terminated, 0.0, acc.discount * boot)
+
+
+def smdp_target_closed(rewards, gamma: float, next_q, terminated=False, next_mask=None) -> jax.Array:
+    """Closed form of the SMDP target for an option that ran k = len(rewards) steps: rewards (k,)."""
+    r = jnp.asarray(rewards, jnp.float32)
+    k = r.shape[0]
+    ret = jnp.sum(r * gamma ** jnp.arange(k, dtype=jnp.float32))
+    boot = max_available(next_q, next_mask)
+    return ret + jnp.where(terminated, 0.0, gamma**k * boot)
+
+
+def _uniform_among(key: jax.Array, mask: jax.Array) -> jax.Array:
+    """Index drawn uniformly among the True entries of mask (n,); 0 if there are none."""
+    u = jax.random.uniform(key, mask.shape)
+    return jnp.argmax(jnp.where(mask, u, -1.0)).astype(jnp.int32)
+
+
+def greedy(key: jax.Array, q: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """argmax of q (n,) over the available entries, ties broken uniformly at random. Returns () int32;
+    0 if nothing is available."""
+    if mask is None:
+        mask = jnp.ones(q.shape, bool)
+    best = jnp.max(jnp.where(mask, q, -jnp.inf))
+    return _uniform_among(key, mask & (q == best))
+
+
+def epsilon_greedy(key: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None = None) -> jax.Array:
+    """With probability ε a uniformly random available choice, otherwise `greedy`. q, mask: (n,).
+
+    Returns () int32, always an available index (0 if the mask is all False, e.g. the exploration option).
+    """
+    if mask is None:
+        mask = jnp.ones(q.shape, bool)
+    k_explore, k_rand, k_greedy = jax.random.split(key, 3)
+    explore = jax.random.uniform(k_explore) < epsilon
+    return jnp.where(explore, _uniform_among(k_rand, mask), greedy(k_greedy, q, mask))

@@ -1,0 +1,162 @@
+"""Novelty motivation: per-option memories S_o of visited states (paper §3.3, spec ALGORITHMS.md §4).
+
+    r_i = −Σ_{j ∈ NN^k_{S_o}(s')} exp(−‖s' − s_j‖² / b²)            (k = 10, b = 0.1 multi-valley / 1 octopus)
+
+computed before s' is stored. With fewer than k stored states the sum runs over those there are; an empty memory
+gives r_i = 0 (maximal novelty).
+
+Storage (n_options, dim, capacity), filled from index 0 up to `count`; a slot is valid iff its index < count.
+When a memory is full (MMLF's rule, ALGORITHMS.md §4): draw 25 stored states at random (with replacement), compare
+the new state's nearest-neighbour distance with theirs, and overwrite the candidate with the smallest one (the
+most redundant), or drop the new state if its own distance is the smallest (ties drop the new state).
+
+The candidates' nearest-neighbour distances come from a cache (`nn_d2`, `nn_idx`) kept up to date on every insert
+in O(capacity), instead of 25 × capacity distances per insert [D, for speed]. It is exact while states are only
+added; when a slot is overwritten, the states whose nearest neighbour was the evicted one get their distance to
+the new occupant, an upper bound of their true distance, which later inserts tighten again. `exact=True` computes
+the candidates' distances exactly instead (slower; the literal rule).
+In the hot loop call `observe` (reward then insert of s', one distance computation, reads ordered before writes).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class NoveltyConfig:
+    b: float = 0.1  # paper §4.1.2: kernel scale, multi-valley (octopus §4.2: 1.0)
+    k: int = struct.field(pytree_node=False, default=10)  # paper §3.3: 10 nearest neighbours
+    capacity: int = struct.field(pytree_node=False, default=2500)  # paper §3.3 footnote 1: |S_o| ≤ 2 500
+    n_candidates: int = struct.field(pytree_node=False, default=25)  # MMLF: 25 random candidates for eviction
+    exact: bool = struct.field(pytree_node=False, default=False)  # exact candidate NN distances instead of cache
+
+
+@struct.dataclass
+class NoveltyMemory:
+    states: jax.Array  # (O, d, C) float32, stored scaled states
+    count: jax.Array  # (O,) int32, number of stored states (slots 0..count-1 valid)
+    nn_d2: jax.Array  # (O, C) float32, cached squared distance of each stored state to its nearest other one
+    nn_idx: jax.Array  # (O, C) int32, slot of that nearest neighbour (−1: none)
+
+    @property
+    def capacity(self) -> int:
+        return int(self.states.shape[-1])
+
+    def valid(self, option) -> jax.Array:
+        """(C,) bool mask of the stored slots of `option`."""
+        return jnp.arange(self.capacity) < self.count[option]
+
+
+def init(n_options: int, capacity: int = 2500, dim: int = 4) -> NoveltyMemory:
+    """Empty memories for `n_options` options."""
+    if n_options < 1 or capacity < 1 or dim < 1:
+        raise ValueError(f"n_options, capacity and dim must be positive, got {n_options}, {capacity}, {dim}")
+    return NoveltyMemory(
+        states=jnp.zeros((n_options, dim, capacity), jnp.float32),
+        count=jnp.zeros((n_options,), jnp.int32),
+        nn_d2=jnp.full((n_options, capacity), jnp.inf, jnp.float32),
+        nn_idx=jnp.full((n_options, capacity), -1, jnp.int32),
+    )
+
+
+def _sq_dist(x: jax.Array, s: jax.Array) -> jax.Array:
+    """Squared distances (C,) between the columns of x (d, C) and s (d,)."""
+    return jnp.sum((x - s[:, None]) ** 2, axis=0)
+
+
+def _nearest(memory: NoveltyMemory, option, s: jax.Array, k: int):
+    """Squared distances (C,) to the stored states (inf where invalid) and the k nearest: (d2, (k,) d2, (k,) slot)."""
+    if k > memory.capacity:
+        raise ValueError(f"k={k} exceeds the memory capacity {memory.capacity}")
+    d2 = jnp.where(memory.valid(option), _sq_dist(memory.states[option], s), jnp.inf)
+    neg, ids = jax.lax.top_k(-d2, k)
+    return d2, -neg, ids
+
+
+def _reward_from(near_d2, b):
+    # exp(-inf) = 0, so missing neighbours (fewer than k stored states) add nothing.
+    return -jnp.sum(jnp.exp(-near_d2 / (b * b)))
+
+
+def reward(memory: NoveltyMemory, option, state: jax.Array, b: float = 0.1, k: int = 10) -> jax.Array:
+    """Novelty reward of reaching `state` (d,) under `option` (before storing it): () float32, in [−k, 0]."""
+    _, near, _ = _nearest(memory, option, jnp.asarray(state, jnp.float32), k)
+    return _reward_from(near, b)
+
+
+def insert(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, n_candidates: int = 25,
+           exact: bool = False) -> NoveltyMemory:
+    """Store `state` (d,) in the memory of `option`, evicting by the rule in the module docstring when full."""
+    s = jnp.asarray(state, jnp.float32)
+    d2 = jnp.where(memory.valid(option), _sq_dist(memory.states[option], s), jnp.inf)
+    return _insert(memory, option, option, s, d2, key, n_candidates, exact)
+
+
+def observe(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, b: float = 0.1, k: int = 10,
+            n_candidates: int = 25, exact: bool = False) -> tuple[jax.Array, NoveltyMemory]:
+    """`reward` then `insert` of the reached `state`, sharing one neighbour search: (r_i, new memory)."""
+    s = jnp.asarray(state, jnp.float32)
+    d2, near_d2, _ = _nearest(memory, option, s, k)
+    r = _reward_from(near_d2, b)
+    # Make the writes depend on r (r <= 0 always, so this adds 0) so that XLA orders the reads before the
+    # in-place writes instead of copying the memory (see prediction_error.observe).
+    option_w = jnp.asarray(option, jnp.int32) + (r > 1.0).astype(jnp.int32)
+    return r, _insert(memory, option, option_w, s, d2, key, n_candidates, exact)
+
+
+def _insert(memory, option, option_w, s, d2, key, n_candidates, exact) -> NoveltyMemory:
+    """Write s into `option`'s memory, given d2 (C,): squared distances to every slot, inf where invalid.
+    (Taking the nearest neighbours from the reward's top-k instead of an argmin here measured slower.)"""
+    cap = memory.capacity
+    idx = jnp.arange(cap)
+    count = memory.count[option]
+    valid = idx < count
+    full = count >= cap
+    nn_d2, nn_idx = memory.nn_d2[option], memory.nn_idx[option]
+
+    cand = jax.random.randint(key, (n_candidates,), 0, cap)
+    if exact:
+        x = memory.states[option]  # (d, C)
+        xc = x[:, cand]  # (d, n_candidates)
+        dc = jnp.sum((x[:, None, :] - xc[:, :, None]) ** 2, axis=0)  # (n_candidates, C)
+        dc = jnp.where((idx[None, :] == cand[:, None]) | ~valid[None, :], jnp.inf, dc)
+        cand_nn = jnp.min(dc, axis=1)
+    else:
+        cand_nn = nn_d2[cand]
+    best = jnp.argmin(cand_nn)
+    slot = jnp.where(full, cand[best], count)
+
+    others = valid & (idx != slot)
+    # The new state's nearest stored neighbour other than the slot it goes to.
+    d2_others = jnp.where(others, d2, jnp.inf)
+    own = jnp.argmin(d2_others)
+    own_d2 = d2_others[own]
+    new_nn = jnp.minimum(own_d2, d2[slot])  # over all stored states, the candidate in `slot` included
+    keep = ~(full & (new_nn <= cand_nn[best]))
+
+    # Cache for the other stored states: the new state may be their new nearest neighbour; those whose nearest
+    # neighbour was the evicted occupant of `slot` take the distance to the new occupant (an upper bound).
+    upd = keep & others & ((nn_idx == slot) | (d2 < nn_d2))
+    at_slot = keep & (idx == slot)
+    new_d2 = jnp.where(upd, d2, jnp.where(at_slot, own_d2, nn_d2))
+    new_idx = jnp.where(upd, slot, jnp.where(at_slot, jnp.where(jnp.isfinite(own_d2), own, -1), nn_idx))
+
+    col = jnp.where(keep, s, memory.states[option, :, slot])
+    return NoveltyMemory(
+        states=memory.states.at[option_w, :, slot].set(col),
+        count=memory.count.at[option_w].set(jnp.where(full, count, count + 1)),
+        nn_d2=memory.nn_d2.at[option_w].set(new_d2),
+        nn_idx=memory.nn_idx.at[option_w].set(new_idx),
+    )
+
+
+def reset_option(memory: NoveltyMemory, option) -> NoveltyMemory:
+    """Empty the memory of one option slot (for a slot that receives a new skill)."""
+    return memory.replace(
+        count=memory.count.at[option].set(0),
+        nn_d2=memory.nn_d2.at[option].set(jnp.inf),
+        nn_idx=memory.nn_idx.at[option].set(-1),
+    )

@@ -1,0 +1,115 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imrl_jax.learn import cmac
+
+RES = (7, 7, 5, 5)
+T = 10
+
+
+def ref_tiles(offsets, res, state):
+    """Plain numpy tile indices: offsets (T, d) of one coding, state (d,)."""
+    s = np.clip(np.asarray(state, np.float64), 0.0, 1.0)
+    dims = tuple(n + 1 for n in res)
+    out = []
+    for off in np.asarray(offsets, np.float64):
+        per_dim = [min(int(np.floor((s[i] + off[i]) * res[i])), res[i]) for i in range(len(res))]
+        out.append(np.ravel_multi_index(per_dim, dims))
+    return np.array(out)
+
+
+def test_offsets_within_one_tile_width():
+    p = cmac.make(jax.random.key(0), RES, T, n_codings=5)
+    off = np.asarray(p.offsets)
+    assert off.shape == (5, T, 4)
+    assert np.all(off >= 0)
+    assert np.all(off < 1.0 / np.asarray(RES)[None, None, :])
+    # independent codings have different offsets
+    assert not np.allclose(off[0], off[1])
+
+
+def test_tile_indices_match_reference():
+    p = cmac.make(jax.random.key(1), RES, T, n_codings=3)
+    rng = np.random.default_rng(0)
+    states = np.concatenate([rng.uniform(-0.2, 1.2, (200, 4)), np.zeros((1, 4)), np.ones((1, 4)),
+                             np.full((1, 4), 1 - 1e-7)])
+    assert p.tiles_per_tiling == 8 * 8 * 6 * 6
+    for c in range(3):
+        got = np.asarray(jax.vmap(lambda s, c=c: cmac.tile_indices(p, s, c))(jnp.asarray(states, jnp.float32)))
+        want = np.stack([ref_tiles(p.offsets[c], RES, s.astype(np.float32)) for s in states])
+        np.testing.assert_array_equal(got, want)
+        assert got.min() >= 0 and got.max() < p.tiles_per_tiling
+
+
+def test_initial_q_is_init_value():
+    p = cmac.make(jax.random.key(2), RES, T, n_codings=2)
+    w = cmac.init_weights(p, 4, -100.0)
+    assert w.shape == (2, 4, T, p.tiles_per_tiling)
+    q = cmac.q_values(p, w, jnp.array([0.3, 0.2, 0.9, 0.1]), 1)
+    np.testing.assert_allclose(np.asarray(q), -100.0, rtol=1e-6)
+
+
+def test_q_after_update_sequence_matches_reference():
+    n_codings, n_actions, init = 3, 4, -100.0
+    p = cmac.make(jax.random.key(3), RES, T, n_codings=n_codings)
+    w = cmac.init_weights(p, n_actions, init)
+    ref = {}  # (c, a, t, tile) -> weight; missing = init / T
+
+    def ref_q(c, a, s):
+        tiles = ref_tiles(p.offsets[c], RES, s)
+        return sum(ref.get((c, a, t, int(tiles[t])), init / T) for t in range(T))
+
+    rng = np.random.default_rng(1)
+    # states drawn near a few centres so updates interact through shared tiles
+    centres = rng.random((3, 4))
+    upd = jax.jit(cmac.update)
+    for _ in range(60):
+        s = np.clip(centres[rng.integers(3)] + rng.normal(0, 0.05, 4), 0, 1).astype(np.float32)
+        c, a = int(rng.integers(n_codings)), int(rng.integers(n_actions))
+        y, lr = float(rng.normal(-50, 30)), float(rng.choice([1.0, 0.5, 0.1]))
+        q = ref_q(c, a, s)
+        for t, tile in enumerate(ref_tiles(p.offsets[c], RES, s)):
+            key = (c, a, t, int(tile))
+            ref[key] = ref.get(key, init / T) + lr * (y - q) / T
+        w = upd(p, w, jnp.asarray(s), a, y, lr, c)
+        if lr == 1.0:
+            assert float(cmac.q_values(p, w, jnp.asarray(s), c)[a]) == pytest.approx(y, abs=1e-3)
+    for _ in range(30):
+        s = np.clip(centres[rng.integers(3)] + rng.normal(0, 0.05, 4), 0, 1).astype(np.float32)
+        for c in range(n_codings):
+            got = np.asarray(cmac.q_values(p, w, jnp.asarray(s), c))
+            want = np.array([ref_q(c, a, s) for a in range(n_actions)])
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
+
+
+def test_jit_and_vmap_over_seeds_agree_with_single_calls():
+    keys = jax.random.split(jax.random.key(4), 3)
+    states = jax.random.uniform(jax.random.key(5), (3, 4))
+
+    def one(key, s):
+        p = cmac.make(key, (5, 5, 3, 3), T, n_codings=2)
+        w = cmac.init_weights(p, 32, 0.0)
+        w = cmac.update(p, w, s, 7, 3.0, 1.0, 1)
+        w = cmac.update(p, w, 1.0 - s, 2, -1.0, 0.5, 0)
+        return jnp.stack([cmac.q_values(p, w, s, 1), cmac.q_values(p, w, 1.0 - s, 0)])
+
+    one_jit = jax.jit(one)
+    single = np.stack([np.asarray(one_jit(k, s)) for k, s in zip(keys, states, strict=True)])
+    np.testing.assert_allclose(np.asarray(one(keys[0], states[0])), single[0], rtol=1e-6, atol=1e-6)
+    batched = np.asarray(jax.jit(jax.vmap(one))(keys, states))
+    np.testing.assert_allclose(batched, single, rtol=1e-6, atol=1e-6)
+    assert single[:, 0, 7] == pytest.approx(3.0, abs=1e-5)
+
+
+def test_memory_per_coding_and_bad_input():
+    p = cmac.make(jax.random.key(0), RES, T)
+    assert cmac.nbytes_per_coding(p, 4) == 8 * 8 * 6 * 6 * T * 4 * 4
+    assert cmac.init_weights(p, 4, 0.0).nbytes == cmac.nbytes_per_coding(p, 4)
+    with pytest.raises(ValueError, match="resolutions"):
+        cmac.make(jax.random.key(0), (7, 0), T)
+    with pytest.raises(ValueError, match="n_tilings"):
+        cmac.make(jax.random.key(0), RES, 0)
+    with pytest.raises(ValueError, match="n_actions"):
+        cmac.init_weights(p, 0, 0.0)

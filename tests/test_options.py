@@ -1,0 +1,120 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imrl_jax.learn import options as opt
+
+
+def four_valley_snapshot(n=40, seed=0):
+    """Nodes in the four quadrants of the (x, y) plane; cluster = quadrant."""
+    rng = np.random.default_rng(seed)
+    nodes = rng.random((n, 4))
+    cluster = (nodes[:, 0] > 0.5).astype(int) + 2 * (nodes[:, 1] > 0.5).astype(int)
+    return nodes, cluster
+
+
+SKILLS = [(0, 1), (1, 0), (0, 2), (2, 3), (3, 1)]
+
+
+def ref_cluster(nodes, cluster, s):
+    return int(cluster[np.argmin(((nodes - s) ** 2).sum(1))])
+
+
+def test_empty_table_has_only_exploration():
+    t = opt.SkillTable.empty(16, 8, 4)
+    s = jnp.array([0.1, 0.2, 0.3, 0.4])
+    av = np.asarray(opt.available(t, s))
+    assert av.tolist() == [True] + [False] * 7
+    assert int(opt.nearest_cluster(t, s)) == -1
+    assert bool(opt.terminates(t, 3, s, jax.random.key(0)))  # empty slot ends at once
+
+
+def test_available_terminates_outcome_match_reference():
+    nodes, cluster = four_valley_snapshot()
+    table, slots = opt.build(nodes, cluster, SKILLS, capacity_nodes=64, capacity_options=8)
+    assert sorted(slots.values()) == [1, 2, 3, 4, 5]
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        s = rng.random(4).astype(np.float32)
+        c = ref_cluster(nodes, cluster, s)
+        want = np.zeros(8, bool)
+        want[0] = True
+        for sk, slot in slots.items():
+            want[slot] = sk[0] == c
+        np.testing.assert_array_equal(np.asarray(opt.available(table, jnp.asarray(s))), want)
+        for (src, dst), slot in slots.items():
+            ends = bool(opt.terminates(table, slot, jnp.asarray(s), jax.random.key(0)))
+            assert ends == (c != src)
+            code = int(opt.outcome(table, slot, jnp.asarray(s)))
+            assert code == (opt.RUNNING if c == src else opt.SUCCESS if c == dst else opt.FAILURE)
+        assert int(opt.outcome(table, opt.EXPLORATION, jnp.asarray(s))) == opt.RUNNING
+
+
+def test_exploration_terminates_with_probability_beta():
+    table = opt.SkillTable.empty(4, 2, 4)
+    keys = jax.random.split(jax.random.key(0), 20000)
+    ends = np.asarray(jax.vmap(lambda k: opt.terminates(table, 0, jnp.zeros(4), k, beta=0.05))(keys))
+    assert abs(ends.mean() - 0.05) < 5 * np.sqrt(0.05 * 0.95 / ends.size)
+
+
+def test_pseudo_reward():
+    codes = jnp.array([opt.RUNNING, opt.SUCCESS, opt.FAILURE])
+    np.testing.assert_array_equal(np.asarray(opt.pseudo_reward(codes)), [-1.0, -1.0, -1000.0])
+    np.testing.assert_array_equal(np.asarray(opt.pseudo_reward(codes, -1.0, -100.0)), [-1.0, -1.0, -100.0])
+
+
+def test_slots_persist_across_builds():
+    nodes, cluster = four_valley_snapshot()
+    _, slots = opt.build(nodes, cluster, SKILLS, capacity_nodes=64, capacity_options=8)
+    new_skills = [(0, 1), (2, 3), (3, 2), (1, 3)]  # (1,0), (0,2), (3,1) vanished; two new ones
+    table2, slots2 = opt.build(nodes, cluster, new_skills, previous_slots=slots, capacity_nodes=64,
+                               capacity_options=8)
+    for sk in [(0, 1), (2, 3)]:
+        assert slots2[sk] == slots[sk]
+    freed = sorted(set(range(1, 8)) - {slots[(0, 1)], slots[(2, 3)]})
+    assert sorted([slots2[(3, 2)], slots2[(1, 3)]]) == freed[:2]
+    assert opt.fresh_slots(slots, slots2) == sorted([slots2[(3, 2)], slots2[(1, 3)]])
+    ov = np.asarray(table2.option_valid)
+    assert ov.sum() == 1 + len(new_skills) and ov[0]
+    for (a, b), slot in slots2.items():
+        assert int(table2.option_src[slot]) == a and int(table2.option_dst[slot]) == b
+
+
+def test_build_errors():
+    nodes, cluster = four_valley_snapshot(n=10)
+    with pytest.raises(ValueError, match="capacity_nodes"):
+        opt.build(nodes, cluster, SKILLS, capacity_nodes=5)
+    with pytest.raises(ValueError, match="capacity_options"):
+        opt.build(nodes, cluster, SKILLS, capacity_options=5)
+    with pytest.raises(ValueError, match="same"):
+        opt.build(nodes, cluster, [(1, 1)])
+    with pytest.raises(ValueError, match="twice"):
+        opt.build(nodes, cluster, [(0, 1), (0, 1)])
+    with pytest.raises(ValueError, match="no node"):
+        opt.build(nodes, cluster, [(0, 7)])
+    with pytest.raises(ValueError, match="NaN"):
+        opt.build(np.full((3, 4), np.nan), [0, 1, 2], [])
+    with pytest.raises(ValueError, match="node_cluster"):
+        opt.build(nodes, cluster[:-1], [])
+
+
+def test_vmap_over_seed_tables_agrees_with_single_calls():
+    tables = []
+    for seed in range(3):
+        nodes, cluster = four_valley_snapshot(n=30 + seed, seed=seed)
+        tables.append(opt.build(nodes, cluster, SKILLS[: 3 + seed % 3], capacity_nodes=64, capacity_options=8)[0])
+    batch = opt.stack(tables)
+    assert batch.nodes.shape == (3, 64, 4)
+    states = jax.random.uniform(jax.random.key(0), (3, 4))
+    keys = jax.random.split(jax.random.key(1), 3)
+    o = jnp.array([1, 2, 3])
+
+    def f(t, s, k, o):
+        return opt.available(t, s), opt.terminates(t, o, s, k), opt.outcome(t, o, s)
+
+    batched = jax.jit(jax.vmap(f))(batch, states, keys, o)
+    for i, t in enumerate(tables):
+        single = f(t, states[i], keys[i], o[i])
+        for b, s in zip(batched, single, strict=True):
+            np.testing.assert_array_equal(np.asarray(b[i]), np.asarray(s))
