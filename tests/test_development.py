@@ -121,7 +121,8 @@ def test_sweep_resume_equals_uninterrupted(tmp_path):
     spec_file.write_text(
         'experiment = "development"\nseeds = [0]\n[base]\ntotal_steps = 2000\nchunk_steps = 1000\nwindow = 500\n'
         "capacity_nodes = 256\ncapacity_options = 48\nsnapshot_steps = []\ngraph_steps = []\n"
-        '[base.ogahc]\nperiod = 1000\nmin_cluster_size = 5\npsi = -0.2\n[grid]\nmotivation = ["novelty", "prediction_error"]\n'
+        "[base.ogahc]\nperiod = 1000\nmin_cluster_size = 5\npsi = -0.2\n"
+        '[grid]\nmotivation = ["novelty", "prediction_error"]\n'
     )
     spec = read_sweep(spec_file)
     assert len(expand(spec)) == 2
