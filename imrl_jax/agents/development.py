@@ -349,6 +349,19 @@ def _graph_record(env, graph, partition) -> dict[str, np.ndarray]:
     }
 
 
+def seed_sharding(n_seeds: int):
+    """A function that places a pytree with a leading seed axis across the local devices (CPU devices too, see
+    `jax_num_cpu_devices`), so the jitted chunk runs the seeds in parallel; identity when there is one device or
+    the seeds do not divide evenly. Results do not depend on the placement."""
+    devices = jax.local_devices()
+    if len(devices) < 2 or n_seeds % len(devices):
+        return lambda tree: tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("seed",)), PartitionSpec("seed"))
+    return lambda tree: jax.device_put(tree, sharding)
+
+
 def discover(
     graph, previous: Partition | None, config: DevelopmentConfig
 ) -> tuple[Partition, list[tuple[int, int]]]:
@@ -387,8 +400,9 @@ def run_development(
     folder = Path(out) if out is not None else None
 
     t0 = time.perf_counter()
-    carry = agent.init_batch(seeds)
-    tables = options.stack([SkillTable.empty(c.capacity_nodes, c.capacity_options, agent.dim)] * n)
+    shard = seed_sharding(n)
+    carry = shard(agent.init_batch(seeds))
+    tables = shard(options.stack([SkillTable.empty(c.capacity_nodes, c.capacity_options, agent.dim)] * n))
     graphs = [
         IFIGE(agent.dim, c.ifige.alpha, c.ifige.zeta, c.ifige.n_exemplars, capacity=c.capacity_nodes,
               n_actions=env.n_actions)
@@ -437,7 +451,7 @@ def run_development(
                 new_tables.append(table)
                 if steps_done in c.graph_steps:
                     graphs_kept.setdefault(steps_done, []).append(_graph_record(env, graph, partitions[i]))
-            tables = options.stack(new_tables)
+            tables = shard(options.stack(new_tables))
             carry = agent.reset_slots(carry, fresh)
             timings["ogahc_s"] += time.perf_counter() - to
 
