@@ -1,0 +1,148 @@
+"""Benchmark IFIGE and FIGE on uniform random exploration of the 2D multi-valley (scaled states).
+
+Prints: IFIGE transitions/s per seed at about 50, 200 and 800 nodes; the time of a 150 000-step graph and node
+counts after 50 000 and 150 000 steps (ζ = 0.3); the vmapped throughput over several seeds; FIGE on 50 000
+transitions with 300 nodes and 30 iterations.
+
+    .venv/bin/python experiments/bench_graph.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from fig4_graphs import random_exploration  # noqa: E402
+
+from imrl_jax.graph.fige import fige  # noqa: E402
+from imrl_jax.graph.ifige import IFIGE, ifige_update_batch, init_state  # noqa: E402
+
+
+def throughput_at(data, target: int, zeta: float, n_timed: int, n_grow: int):
+    """Grow a graph on `data` (n_grow steps, or until it has >= target nodes), then time the next n_timed
+    transitions (compiled)."""
+    s, a, sn = data
+    g = IFIGE(4, zeta=zeta, start_state=s[0])
+    pos = 0
+    while g.n_nodes < target and pos < n_grow:
+        g.update(s[pos : pos + 2000], a[pos : pos + 2000], sn[pos : pos + 2000])
+        pos += 2000
+    seg = slice(pos, pos + n_timed)
+    warm = IFIGE.from_arrays(g.to_arrays())  # same bucket: compiles outside the timing
+    warm.update(s[seg], a[seg], sn[seg])
+    n0 = g.n_nodes
+    t0 = time.perf_counter()
+    g.update(s[seg], a[seg], sn[seg])
+    dt = time.perf_counter() - t0
+    if warm.state.capacity != g.state.capacity:
+        print("   (note: bucket grew during the timed run)")
+    return n0, g.n_nodes, g.state.capacity, n_timed / dt
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--parts", nargs="+", default=["throughput", "run", "vmap", "fige"],
+                    choices=["throughput", "run", "vmap", "fige"], help="which measurements to make")
+    args = ap.parse_args(argv)
+    q = args.quick
+    n_long = 20_000 if q else 150_000
+    print(f"jax {jax.__version__}, devices {jax.devices()}, cpu count {os.cpu_count()}")
+
+    t0 = time.perf_counter()
+    data = random_exploration(n_long, args.seed)[:3]
+    print(f"random exploration, {n_long} steps: {time.perf_counter() - t0:.1f} s")
+
+    parts = set(args.parts)
+    if "throughput" in parts:
+        bench_throughput(data, q)
+    if "run" in parts:
+        bench_run(data, n_long)
+    if "vmap" in parts:
+        bench_vmap(q)
+    if "fige" in parts:
+        bench_fige(data, q)
+
+
+def bench_throughput(data, q):
+    """Throughput against graph size (a larger ζ keeps the graph small: ~50 nodes at ζ = 0.6, ~800 at ζ = 0.2)."""
+    print("\nIFIGE throughput per seed (compiled; continuing the exploration stream)")
+    targets = [(50, 0.6), (200, 0.3)] + ([] if q else [(800, 0.2)])
+    for target, zeta in targets:
+        n0, n1, cap, rate = throughput_at(
+            data, target, zeta, 1_000 if q else 5_000, n_grow=10_000 if q else 60_000
+        )
+        print(f"  ~{target:>4} nodes (zeta={zeta}): {n0}->{n1} nodes, bucket {cap}: {rate:,.0f} transitions/s")
+
+
+def bench_run(data, n_long):
+    """A whole run, chunked like the agent does (5 000 steps), compile included and excluded."""
+    print(f"\nIFIGE {n_long}-step graph, zeta=0.3, chunks of 5 000")
+    s, a, sn = data
+    g = IFIGE(4, start_state=s[0])
+    t_total = time.perf_counter()
+    for lo in range(0, n_long, 5000):
+        t1 = time.perf_counter()
+        g.update(s[lo : lo + 5000], a[lo : lo + 5000], sn[lo : lo + 5000])
+        hi = lo + 5000
+        if hi in (20_000, 50_000, 100_000, 150_000) or hi == n_long:
+            print(f"  after {hi:>7} steps: {g.n_nodes} nodes (bucket {g.state.capacity}), "
+                  f"last chunk {time.perf_counter() - t1:.2f} s")
+    wall = time.perf_counter() - t_total
+    # Rerun on a fresh graph now that every bucket is compiled: the steady-state cost of a run.
+    g2 = IFIGE(4, start_state=s[0])
+    t1 = time.perf_counter()
+    for lo in range(0, n_long, 5000):
+        g2.update(s[lo : lo + 5000], a[lo : lo + 5000], sn[lo : lo + 5000])
+    warm_wall = time.perf_counter() - t1
+    print(f"  total {wall:.1f} s with compilation, {warm_wall:.1f} s compiled ({n_long / warm_wall:,.0f} tr/s)")
+    t1 = time.perf_counter()
+    tg = g2.transition_graph()
+    print(f"  transition_graph(): {time.perf_counter() - t1:.2f} s ({tg.n_nodes} nodes, {tg.counts.nnz} edges)")
+
+
+def bench_vmap(q):
+    """ifige_update_batch over seeds (one capacity for all)."""
+    n_seeds = 4 if q else 10
+    n_steps = 2_000 if q else 10_000
+    cap = 256
+    print(f"\nifige_update_batch: {n_seeds} seeds x {n_steps} steps, capacity {cap}")
+    chunks = [random_exploration(n_steps, 100 + k)[:3] for k in range(n_seeds)]
+    st = jax.vmap(lambda x: init_state(x, cap, 25))(np.stack([c[0][0] for c in chunks]))
+    stacked = [np.stack(x) for x in zip(*chunks, strict=True)]
+    half = n_steps // 2
+    first = ifige_update_batch(st, *(x[:, :half] for x in stacked))  # compile + first half
+    jax.block_until_ready(first)
+    t1 = time.perf_counter()
+    out = ifige_update_batch(first, *(x[:, half:] for x in stacked))
+    jax.block_until_ready(out)
+    dt = time.perf_counter() - t1
+    print(f"  nodes per seed {np.asarray(out.n_nodes).tolist()}; overflow {bool(np.any(out.overflow))}")
+    print(f"  second half: {n_seeds * (n_steps - half) / dt:,.0f} transitions/s in all, "
+          f"{(n_steps - half) / dt:,.0f} per seed")
+
+
+def bench_fige(data, q):
+    """Batch FIGE."""
+    s, a, sn = data
+    n_fige = 10_000 if q else 50_000
+    n_nodes = 100 if q else 300
+    print(f"\nFIGE: {n_fige} transitions, {n_nodes} nodes, 30 iterations")
+    fa = (s[:n_fige], a[:n_fige], sn[:n_fige])
+    for label in ("first call (compiles)", "second call"):
+        t1 = time.perf_counter()
+        fg = fige(*fa, n_nodes=n_nodes, n_iterations=30, key=jax.random.PRNGKey(0), n_actions=4)
+        print(f"  {label}: {time.perf_counter() - t1:.2f} s ({fg.counts.nnz} edges)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,270 @@
+"""Figure 7 of the paper: the task phase on the multi-valley (12 tasks, 5 000 episodes), skills from developmental
+periods of 10 000 … 150 000 steps under novelty and prediction error, against the "No skills" flat agent.
+
+    python experiments/fig7_tasks.py                          # 10 seeds, 5 000 episodes, all settings
+    python experiments/fig7_tasks.py --quick                  # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
+    python experiments/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
+
+Development snapshots come from imrl_jax.agents.development.run_or_load (cached under --runs); each task-phase run
+is cached under --out/<setting>/. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements
+beside the measured numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from imrl_jax.agents import tasks as T
+from imrl_jax.agents.development import DevelopmentConfig, run_or_load
+from imrl_jax.agents.flat import FlatConfig, run_flat
+from imrl_jax.analysis import results as results_io
+from imrl_jax.analysis.results import mean_sem, write_json
+from imrl_jax.envs.multivalley import EnvParams
+
+MOTIVATIONS = ("novelty", "prediction_error")
+DEV_STEPS = (10_000, 30_000, 50_000, 100_000, 150_000)
+PAPER = {  # paper §4.1.3, Fig. 7
+    10_000: "faster than flat at first, converges to considerably worse policies",
+    30_000: "novelty: close to optimal; prediction error: not",
+    50_000: "both approach the optimum considerably faster than flat, end slightly above the optimum (steps)",
+    "flat": "reaches the optimum after about 5 000 episodes",
+}
+WINDOWS = ((0, 100), (0, 500), (500, 1000), (1000, 2000))  # episode ranges compared with flat
+
+
+def smooth(x: np.ndarray, width: int) -> np.ndarray:
+    """Moving average over episodes (last axis), 'valid' part only; NaN-aware."""
+    if width <= 1 or x.shape[-1] < width:
+        return x
+    ok = np.isfinite(x)
+    c = np.cumsum(np.where(ok, x, 0.0), axis=-1)
+    n = np.cumsum(ok, axis=-1)
+    pad = np.zeros(x.shape[:-1] + (1,))
+    c, n = np.concatenate([pad, c], -1), np.concatenate([pad, n], -1)
+    s, k = c[..., width:] - c[..., :-width], n[..., width:] - n[..., :-width]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(k > 0, s / np.maximum(k, 1), np.nan)
+
+
+def cached(folder: Path, run):
+    if results_io.is_finished(folder):
+        return T.load_task_results(folder), True
+    res = run()
+    res.save(folder)
+    return res, False
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=10, help="seeds per setting (default 10, as in the paper)")
+    ap.add_argument("--episodes", type=int, default=5_000, help="episodes (default 5 000, as in the paper)")
+    ap.add_argument("--dev-steps", type=int, nargs="+", default=list(DEV_STEPS), help="developmental lengths")
+    ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
+    ap.add_argument("--max-episode-steps", type=int, default=10_000, help="episode cap (paper: 10⁴)")
+    ap.add_argument("--smooth", type=int, default=50, help="moving-average width in episodes for the plot")
+    ap.add_argument("--batch", choices=("setting", "all"), default="setting",
+                    help="vmap the seeds of one setting per call, or all skill settings in one call")
+    ap.add_argument("--no-flat", action="store_true", help="skip the flat agent")
+    ap.add_argument("--out", default="results/fig7")
+    ap.add_argument("--runs", default="results/development", help="where development runs are cached")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 2 seeds, 30 episodes, 10 000 dev steps")
+    ap.add_argument("--bench", type=int, default=0, metavar="STEPS",
+                    help="only measure throughput: STEPS steps per lane for 10 and 100 lanes, then exit")
+    args = ap.parse_args(argv)
+    if args.bench:
+        return bench(args.bench, args.runs)
+    if args.quick:
+        args.seeds, args.episodes, args.dev_steps, args.max_episode_steps = 2, 30, [10_000], 2_000
+        args.smooth = 5
+        args.out = args.out + "_quick"
+    for d in args.dev_steps:
+        if d < 5_000 or d % 5_000:
+            raise SystemExit(f"--dev-steps must be multiples of 5 000 (the discovery period), got {d}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(args.seeds))
+    env = EnvParams(max_steps_in_episode=args.max_episode_steps)
+    t_all = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    # Development snapshots: the default config (150 000 steps) shares its cache with Figures 5 and 6.
+    snapshots = {}
+    t0 = time.perf_counter()
+    for m in args.motivations:
+        dev_steps = sorted(set(args.dev_steps))
+        default = DevelopmentConfig()
+        if set(dev_steps) <= set(default.snapshot_steps) and max(dev_steps) == default.total_steps:
+            cfg = DevelopmentConfig(motivation=m)
+        else:
+            cfg = DevelopmentConfig(motivation=m, total_steps=max(dev_steps), snapshot_steps=tuple(dev_steps))
+        res = run_or_load(cfg, seeds, root=args.runs)
+        for d in dev_steps:
+            snapshots[(m, d)] = Path(res.folder) / f"snapshot_{d}.npz"
+            if not snapshots[(m, d)].exists():
+                raise SystemExit(f"missing snapshot {snapshots[(m, d)]}; delete {res.folder} to rerun development")
+    timings["development_s"] = time.perf_counter() - t0
+
+    # Task phase over the skills.
+    tcfg = T.TaskConfig(n_episodes=args.episodes, env=env)
+    results: dict[str, T.TaskResults] = {}
+    t0 = time.perf_counter()
+    keys = [(m, d) for m in args.motivations for d in sorted(set(args.dev_steps))]
+    labels = {k: f"{k[0]}_{k[1]}" for k in keys}
+    todo = [k for k in keys if not results_io.is_finished(out / labels[k])]
+    for k in keys:
+        if k not in todo:
+            results[labels[k]] = T.load_task_results(out / labels[k])
+    groups = [todo] if args.batch == "all" and todo else [[k] for k in todo]
+    for group in groups:
+        runs = T.run_tasks_batch(tcfg, [(snapshots[k], seeds, seeds) for k in group], [labels[k] for k in group])
+        for k, r in zip(group, runs, strict=True):
+            r.save(out / labels[k])
+            results[labels[k]] = r
+    timings["skills_s"] = time.perf_counter() - t0
+
+    if not args.no_flat:
+        t0 = time.perf_counter()
+        results["flat"], _ = cached(out / "flat", lambda: run_flat(FlatConfig(n_episodes=args.episodes, env=env),
+                                                                   seeds))
+        timings["flat_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    ref = T.estimate_optimal_steps(n_starts=100)
+    timings["reference_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_all
+
+    summary = summarise(results, ref, args)
+    summary["timings"] = timings
+    summary["run_timings"] = {k: r.timings | {"total_steps": r.total_steps} for k, r in results.items()}
+    write_json(out / "summary.json", summary)
+    plot(results, ref, args, out / "fig7_tasks.png")
+    print(f"\nwrote {out / 'fig7_tasks.png'} and {out / 'summary.json'}; wall time {timings['total_s']:.0f} s "
+          f"(development {timings['development_s']:.0f} s, skills {timings['skills_s']:.0f} s, "
+          f"flat {timings.get('flat_s', 0):.0f} s)")
+
+
+def bench(steps: int, runs: str) -> None:
+    """Lane-steps per second of both agents (compile excluded) for 10 and 100 lanes, on the largest cached
+    150 000-step snapshot if there is one, else on a synthetic table of 400 nodes and 8 skills."""
+    snap = None
+    for p in sorted(Path(runs).glob("*/snapshot_150000.npz")):
+        snap = T.read_snapshot(p)
+        print(f"bench: skills of {p}")
+        break
+    if snap is None:
+        snap = synthetic_snapshot()
+        print("bench: synthetic snapshot (400 nodes, 8 skills)")
+    n_dev = int(snap["option_w"].shape[0])
+    chunk = min(steps, 20_000)
+    steps = max(chunk, steps // chunk * chunk)
+    for lanes in (10, 100):
+        cap = dict(n_episodes=100_000, chunk_steps=chunk, max_total_steps=steps)
+        t = T.run_tasks_batch(T.TaskConfig(**cap), [(snap, list(range(lanes)), [i % n_dev for i in range(lanes)])],
+                              ["bench"], progress=False)[0]
+        f = run_flat(FlatConfig(**cap), list(range(lanes)), progress=False)
+        print(f"  {lanes:3d} lanes x {steps} steps: skills {t.timings['steps_per_s_after_compile']:9.0f} lane-steps/s "
+              f"(compile {t.timings['compile_s']:.1f} s), flat {f.timings['steps_per_s_after_compile']:9.0f} "
+              f"lane-steps/s (compile {f.timings['compile_s']:.1f} s)", flush=True)
+
+
+def synthetic_snapshot(n_nodes: int = 400, seed: int = 0) -> dict:
+    """Random nodes labelled by their valley, one fresh skill per ordered pair of adjacent valleys."""
+    import jax
+
+    from imrl_jax.envs.multivalley import MultiValley
+    from imrl_jax.learn import cmac
+
+    env = MultiValley(2)
+    rng = np.random.default_rng(seed)
+    nodes = rng.uniform(0, 1, (n_nodes, 4)).astype(np.float32)
+    low, high = env.bounds
+    valley = np.asarray(env.valley_index(low[:2] + nodes[:, :2] * (high[:2] - low[:2]))).astype(np.int32)
+    pairs = [(0, 1), (1, 0), (0, 2), (2, 0), (1, 3), (3, 1), (2, 3), (3, 2)]
+    o = 32
+    src, dst, ov = np.full(o, -1, np.int32), np.full(o, -1, np.int32), np.zeros(o, bool)
+    ov[0] = True
+    for k, (a, b) in enumerate(pairs):
+        src[k + 1], dst[k + 1], ov[k + 1] = a, b, True
+    p = cmac.make(jax.random.PRNGKey(seed), (7, 7, 5, 5), 10, o)
+    one = {"option_w": np.asarray(cmac.init_weights(p, 4, -100.0)), "option_offsets": np.asarray(p.offsets),
+           "table/nodes": nodes, "table/node_cluster": valley, "table/node_valid": np.ones(n_nodes, bool),
+           "table/option_src": src, "table/option_dst": dst, "table/option_valid": ov}
+    return {k: v[None] for k, v in one.items()}
+
+
+def summarise(results, ref, args) -> dict:
+    n = args.episodes
+    windows = list(dict.fromkeys([(a, min(b, n)) for a, b in WINDOWS if a < n] + [(max(0, n - 500), n)]))
+    summary: dict = {"optimal_estimate": {"mean": ref["mean"], "per_task": ref["per_task"].tolist(),
+                                          "method": "hand-made energy-pumping controller, best brake speed per task"}}
+    print(f"\nReference line: controller estimate of the optimum {ref['mean']:.0f} steps per episode "
+          f"(per task {np.round(ref['per_task']).astype(int).tolist()})")
+    head = "  ".join(f"{a:>4d}-{b:<5d}" for a, b in windows)
+    print(f"\nFigure 7: mean steps per episode (mean over seeds ± SEM) by episode range\n  {'setting':24s} {head}")
+    means = {}
+    for k, r in results.items():
+        x = r.steps_per_episode
+        row = []
+        for a, b in windows:
+            m, s = mean_sem(np.nanmean(x[:, a:b], axis=1))
+            row.append((float(m), float(s)))
+        means[k] = row
+        summary[k] = {"windows": {f"{a}-{b}": {"mean": m, "sem": s} for (a, b), (m, s) in zip(windows, row,
+                                                                                               strict=True)},
+                      "solved_share": float(np.mean(r.solved)), "unfinished": int(np.isnan(x).sum())}
+        print(f"  {k:24s} " + "  ".join(f"{m:6.0f}±{s:<4.0f}" for m, s in row))
+    if "flat" in means:
+        print("\nWhich settings beat flat (fewer steps, means over seeds) per episode range; paper's statement:")
+        for k, row in means.items():
+            if k == "flat":
+                continue
+            beats = ["yes" if m < means["flat"][i][0] else "no " for i, (m, _) in enumerate(row)]
+            d = int(k.rsplit("_", 1)[1])
+            claim = PAPER[10_000] if d < 30_000 else PAPER[30_000] if d < 50_000 else PAPER[50_000]
+            summary[k]["beats_flat"] = beats
+            print(f"  {k:24s} " + "  ".join(f"{b:>11s}" for b in beats) + f"    paper: {claim}")
+        print(f"  {'flat':24s} final {means['flat'][-1][0]:.0f} steps vs optimum estimate {ref['mean']:.0f}"
+              f"    paper: {PAPER['flat']}")
+    return summary
+
+
+def plot(results, ref, args, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    motivations = [m for m in args.motivations]
+    fig, axes = plt.subplots(1, len(motivations), figsize=(6 * len(motivations), 4.5), sharey=True, squeeze=False)
+    dev = sorted(set(args.dev_steps))
+    colours = plt.cm.viridis(np.linspace(0, 0.9, max(1, len(dev))))
+    for ax, m in zip(axes[0], motivations, strict=True):
+        curves = [(f"{d // 1000}k dev. steps", results.get(f"{m}_{d}"), c) for d, c in zip(dev, colours,
+                                                                                              strict=True)]
+        curves.append(("No skills", results.get("flat"), "tab:red"))
+        for name, r, c in curves:
+            if r is None:
+                continue
+            y = smooth(r.steps_per_episode, args.smooth)
+            mean, sem = mean_sem(y, axis=0)
+            ep = np.arange(y.shape[1]) + (args.smooth if y.shape[1] < r.steps_per_episode.shape[1] else 1)
+            ax.plot(ep, mean, color=c, label=name, lw=1.2)
+            ax.fill_between(ep, np.maximum(mean - sem, 1), mean + sem, color=c, alpha=0.25, lw=0)
+        ax.axhline(ref["mean"], color="k", ls="--", lw=1, label="optimum (controller estimate)")
+        ax.set_yscale("log")
+        ax.set_title(m.replace("_", " "))
+        ax.set_xlabel("episode")
+        ax.grid(alpha=0.3, which="both")
+    axes[0][0].set_ylabel(f"steps per episode (moving average of {args.smooth})")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

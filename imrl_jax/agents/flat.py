@@ -1,0 +1,132 @@
+"""The "No skills" baseline of Fig. 7 (paper §4.1.3; spec ALGORITHMS.md §5): a monolithic agent that learns one
+flat policy per task by one-step Q-learning over the 4 primitive actions, one CMAC (7, 7, 5, 5) × 10 tilings per
+task initialised to 0 [D], ε-greedy (ε 0.01), γ 0.99, lr 1, under the same continuing task protocol as the skill
+agent (`imrl_jax.agents.tasks.continue_protocol`). A success is terminal (target = r); a timeout bootstraps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from imrl_jax.agents.tasks import (
+    EpisodeRecord,
+    TaskResults,
+    _check_common,
+    allowed_tasks,
+    continue_protocol,
+    first_task,
+    record_init,
+    records_to_arrays,
+    run_lanes,
+    step_cap,
+)
+from imrl_jax.config import to_dict
+from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
+from imrl_jax.envs.scaling import scale
+from imrl_jax.learn import cmac, qlearning
+from imrl_jax.learn.qlearning import QLearningConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class FlatConfig:
+    """The flat baseline; defaults are the paper's multi-valley values."""
+
+    n_episodes: int = 5_000  # §4.1.3 / Fig. 7: 5 000 episodes
+    n_valleys: int = 2  # §4.1.1: 2 × 2 valleys, 12 tasks
+    env: EnvParams = dataclasses.field(default_factory=EnvParams)  # §4.1.1 dynamics, §4.1.3 goal and 10⁴-step cap
+    resolutions: tuple[int, ...] = (7, 7, 5, 5)  # ALGORITHMS.md §5 [D]: the option policies' 7²·5² tiles (§4.1.2)
+    n_tilings: int = 10  # §4.1.2: 10 tilings
+    init_value: float = 0.0  # ALGORITHMS.md §5 [D]: values initialised to 0
+    qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
+    chunk_steps: int = 20_000  # steps per jitted call
+    max_total_steps: int = 0  # safety cap on steps per lane; 0 = n_episodes × max_episode_steps
+    task_subset: tuple[int, ...] = ()  # task indices in play; () = all 12 (§4.1.3); a subset is for tests
+
+    def __post_init__(self):
+        _check_common(self, "FlatConfig")
+        if len(self.resolutions) != MultiValley.obs_dim or any(int(n) != n or n < 1 for n in self.resolutions):
+            raise ValueError(f"FlatConfig.resolutions must be {MultiValley.obs_dim} positive integers, "
+                             f"got {self.resolutions!r}")
+
+    @property
+    def max_episode_steps(self) -> int:
+        return int(self.env.max_steps_in_episode)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+
+@struct.dataclass
+class FlatState:
+    env_state: EnvState
+    s: jax.Array  # (d,) scaled state
+    w_cmac: cmac.CMACParams  # one coding per task
+    w: jax.Array  # (n_tasks, n_actions, tilings, tiles)
+    key: jax.Array
+    record: EpisodeRecord
+
+
+class FlatAgent:
+    """Device side of the flat agent; all methods are pure."""
+
+    def __init__(self, config: FlatConfig):
+        self.config = config
+        self.env = MultiValley(config.n_valleys)
+        self.params = config.env
+        self.bounds = self.env.bounds
+        self._chunk = jax.jit(jax.vmap(self._scan_chunk, in_axes=(0, None)))
+
+    def init(self, key: jax.Array) -> FlatState:
+        c = self.config
+        k_cmac, k_env, k_run = jax.random.split(key, 3)
+        w_cmac = cmac.make(k_cmac, c.resolutions, c.n_tilings, n_codings=self.env.n_tasks)
+        obs, env_state = first_task(self.env, k_env, self.params, allowed_tasks(c))
+        return FlatState(
+            env_state=env_state, s=scale(obs, self.bounds), w_cmac=w_cmac,
+            w=cmac.init_weights(w_cmac, self.env.n_actions, c.init_value), key=k_run,
+            record=record_init(c.n_episodes),
+        )
+
+    def agent_step(self, st: FlatState) -> FlatState:
+        q = self.config.qlearning
+        k_next, k_eps, k_task = jax.random.split(st.key, 3)
+        task = st.env_state.task
+        action = qlearning.epsilon_greedy(k_eps, cmac.q_values(st.w_cmac, st.w, st.s, task), q.epsilon)
+        obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
+        s_next = scale(obs, self.bounds)
+        y = qlearning.one_step_target(reward, cmac.q_values(st.w_cmac, st.w, s_next, task), terminated, q.gamma)
+        w = cmac.update(st.w_cmac, st.w, st.s, action, y, q.lr, task)
+        env_state, record, _ = continue_protocol(self.env, k_task, env_state, terminated, truncated, st.record,
+                                                 allowed_tasks(self.config))
+        return st.replace(env_state=env_state, s=s_next, w=w, key=k_next, record=record)
+
+    def _scan_chunk(self, st: FlatState, _unused) -> FlatState:
+        st, _ = jax.lax.scan(lambda carry, _: (self.agent_step(carry), None), st, None,
+                             length=self.config.chunk_steps)
+        return st
+
+    def run_chunk(self, st: FlatState, consts=None) -> FlatState:
+        return self._chunk(st, consts)
+
+
+def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = True) -> TaskResults:
+    """The flat baseline for every seed (vmapped). Returns TaskResults with steps_per_episode
+    (n_seeds, n_episodes)."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must not be empty")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {seeds}")
+    agent = FlatAgent(config)
+    carry = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
+    carry, steps, timings = run_lanes(agent.run_chunk, carry, None, config.n_episodes, config.chunk_steps,
+                                      step_cap(config), progress, "flat")
+    lengths, tasks, solved = records_to_arrays(carry.record)
+    return TaskResults(config=config, seeds=seeds, steps_per_episode=lengths, tasks=tasks, solved=solved,
+                       total_steps=steps, timings=timings, label="flat")

@@ -1,0 +1,570 @@
+"""The task phase on the multi-valley (paper §4.1.3, Fig. 7; decisions in spec ALGORITHMS.md §1 and §5).
+
+The agent's "adulthood": in each episode one of the 12 tasks (start valley i, target valley j ≠ i) must be solved by
+reaching the floor of valley j with ‖(vx, vy)‖₂ ≤ 0.03; reward −1 per step.
+
+Continuing protocol (ALGORITHMS.md §1, shared with the flat baseline in `imrl_jax.agents.flat`):
+  * the phase starts with a task drawn uniformly among all tasks, the car at rest at a uniformly random point of its
+    start floor (`MultiValley.reset`) [D: the snapshots carry no car state];
+  * after a success the car stays where it is and the next task is drawn uniformly among the tasks that start in
+    the valley the car is in (the success valley);
+  * after `max_episode_steps` = 10⁴ steps without success the episode is interrupted, the car stays, and the next
+    task is drawn uniformly among the tasks that start in the car's current valley (`valley_index`, floor or not).
+
+The skill agent (`run_tasks`), one step for one lane (a lane = one development seed's snapshot × one RNG seed):
+  1. where the last choice ended: choose ε-greedily among the choices available at s on the task's own top-level
+     CMAC (one (5, 5, 3, 3) × 10 coding per task, init 0): the skills whose source cluster is c(s); the exploration
+     option (slot 0) is removed;
+  2. the choice acts: a skill ε-greedily on its option CMAC, a primitive fallback (below) its action;
+  3. the domain steps; c(s') is the one nearest-node search of the step (cached for the next step);
+  4. the running skill learns from its pseudo-reward only (one-step Q-learning, lr 1, as in development step 4);
+  5. the top level accumulates the discounted external reward and makes an SMDP Q-learning update of
+     Q_task(s_start, choice) when the choice ends or the episode ends (no bootstrap after a success; a timeout
+     bootstraps, it is not a terminal state);
+  6. the protocol above; an episode end forces a new choice.
+No motivation, no discovery: the graph, clusters and skill table are frozen.
+
+Primitive fallback [D]: a state whose cluster has no skill (a cluster too small to be established, or a valley whose
+skills were not discovered yet) offers the 4 primitive actions as one-step choices of the task policy instead; they
+exist only where no skill exists, so everywhere else the agent chooses among its skills alone, as in the paper.
+Why: the SMDP target bootstraps on max over the choices available at s'; with none available it would use 0 (the
+value of a terminal state), which is optimistic next to the true negative values and would lure the task policy
+into skill-less regions. A uniform random action would be available, but one-step choices with learned values let
+the task policy learn to leave such a region. Their values live in the same per-task top-level coding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from imrl_jax.analysis import results as results_io
+from imrl_jax.config import to_dict
+from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
+from imrl_jax.envs.scaling import scale
+from imrl_jax.learn import cmac, options, qlearning
+from imrl_jax.learn.options import OptionConfig, SkillTable
+from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
+
+TABLE_FIELDS = ("nodes", "node_cluster", "node_valid", "option_src", "option_dst", "option_valid")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """The task phase over discovered skills; defaults are the paper's multi-valley values."""
+
+    n_episodes: int = 5_000  # §4.1.3 / Fig. 7: 5 000 episodes
+    n_valleys: int = 2  # §4.1.1: 2 × 2 valleys, 12 tasks
+    env: EnvParams = dataclasses.field(default_factory=EnvParams)  # §4.1.1 dynamics, §4.1.3 goal and 10⁴-step cap
+    top_resolutions: tuple[int, ...] = (5, 5, 3, 3)  # §4.1.2: higher-level policy 5²·3² tiles
+    top_init_value: float = 0.0  # §4.1.2: higher-level values initialised to 0
+    learn_options: bool = True  # §4.1.3: skills keep improving from their pseudo-reward in the task phase
+    options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
+    qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
+    chunk_steps: int = 20_000  # steps per jitted call (progress and the stopping test run between calls)
+    max_total_steps: int = 0  # safety cap on steps per lane; 0 = n_episodes × max_episode_steps
+    task_subset: tuple[int, ...] = ()  # task indices in play; () = all 12 (§4.1.3); a subset is for tests
+
+    def __post_init__(self):
+        _check_common(self, "TaskConfig")
+
+    @property
+    def max_episode_steps(self) -> int:
+        return int(self.env.max_steps_in_episode)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+
+def _check_common(c, name: str) -> None:
+    if not isinstance(c.env, EnvParams):
+        raise TypeError(f"{name}.env must be an EnvParams, got {type(c.env).__name__}")
+    for f in ("n_episodes", "n_valleys", "max_episode_steps", "chunk_steps"):
+        v = getattr(c, f)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}.{f} must be a positive integer, got {v!r}")
+    if c.n_valleys < 2:
+        raise ValueError(f"{name}.n_valleys must be >= 2 (with one valley there are no tasks), got {c.n_valleys}")
+    if isinstance(c.max_total_steps, bool) or not isinstance(c.max_total_steps, int) or c.max_total_steps < 0:
+        raise ValueError(f"{name}.max_total_steps must be an integer >= 0, got {c.max_total_steps!r}")
+    n_tasks = MultiValley(c.n_valleys).n_tasks
+    bad = [t for t in c.task_subset if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t < n_tasks]
+    if bad or len(set(c.task_subset)) != len(c.task_subset):
+        raise ValueError(f"{name}.task_subset must hold distinct task indices in [0, {n_tasks}), got "
+                         f"{c.task_subset!r}")
+    q = c.qlearning
+    if not (0.0 <= q.epsilon <= 1.0 and 0.0 <= q.gamma <= 1.0 and q.lr >= 0.0):
+        raise ValueError(f"{name}.qlearning needs 0 <= epsilon, gamma <= 1 and lr >= 0, got {q}")
+
+
+def step_cap(c) -> int:
+    return c.max_total_steps or c.n_episodes * c.max_episode_steps
+
+
+def allowed_tasks(c) -> jax.Array:
+    """(T,) bool mask of the tasks in play."""
+    n_tasks = MultiValley(c.n_valleys).n_tasks
+    if not c.task_subset:
+        return jnp.ones((n_tasks,), bool)
+    return jnp.zeros((n_tasks,), bool).at[jnp.asarray(c.task_subset)].set(True)
+
+
+# ----------------------------------------------------------------------------------------------- protocol
+@struct.dataclass
+class EpisodeRecord:
+    """Episode boundaries of one lane, on device: the first E episodes are kept, `count` counts all."""
+
+    lengths: jax.Array  # (E,) int32 steps of each episode (0 = not finished yet)
+    tasks: jax.Array  # (E,) int32 task index of each episode
+    solved: jax.Array  # (E,) bool, ended by success (False = interrupted after max_episode_steps)
+    count: jax.Array  # () int32 episodes finished so far
+
+
+def record_init(n_episodes: int) -> EpisodeRecord:
+    return EpisodeRecord(
+        lengths=jnp.zeros((n_episodes,), jnp.int32), tasks=jnp.full((n_episodes,), -1, jnp.int32),
+        solved=jnp.zeros((n_episodes,), bool), count=jnp.zeros((), jnp.int32),
+    )
+
+
+def record_episode(rec: EpisodeRecord, ended, length, task, solved) -> EpisodeRecord:
+    """Write one finished episode at position `count` (a no-op when `ended` is False or the record is full)."""
+    n = rec.lengths.shape[0]
+    i = jnp.minimum(rec.count, n - 1)
+    write = ended & (rec.count < n)
+    return EpisodeRecord(
+        lengths=rec.lengths.at[i].set(jnp.where(write, length, rec.lengths[i])),
+        tasks=rec.tasks.at[i].set(jnp.where(write, task, rec.tasks[i])),
+        solved=rec.solved.at[i].set(jnp.where(write, solved, rec.solved[i])),
+        count=rec.count + ended.astype(jnp.int32),
+    )
+
+
+def draw_task(
+    key: jax.Array, task_table: jax.Array, valley: jax.Array, allowed: jax.Array | None = None
+) -> jax.Array:
+    """A task drawn uniformly among the rows of task_table (T, 2) whose start valley is `valley`: () int32.
+
+    allowed (T,) bool restricts the draw to a subset of the tasks (`task_subset` of the configs); when no allowed
+    task starts in `valley`, the draw is uniform among all allowed tasks."""
+    mask = task_table[:, 0] == valley
+    if allowed is not None:
+        mask = jnp.where(jnp.any(mask & allowed), mask & allowed, allowed)
+    u = jax.random.uniform(key, mask.shape)
+    return jnp.argmax(jnp.where(mask, u, -1.0)).astype(jnp.int32)
+
+
+def first_task(
+    env: MultiValley, key: jax.Array, params: EnvParams, allowed: jax.Array | None = None
+) -> tuple[jax.Array, EnvState]:
+    """Start of the task phase: a uniformly random (allowed) task, the car at rest in its start floor."""
+    k_task, k_pos = jax.random.split(key)
+    allowed = jnp.ones((env.n_tasks,), bool) if allowed is None else allowed
+    u = jax.random.uniform(k_task, (env.n_tasks,))
+    task = jnp.argmax(jnp.where(allowed, u, -1.0)).astype(jnp.int32)
+    return env.reset(k_pos, params, task)
+
+
+def continue_protocol(
+    env: MultiValley, key: jax.Array, env_state: EnvState, terminated, truncated, rec: EpisodeRecord,
+    allowed: jax.Array | None = None,
+) -> tuple[EnvState, EpisodeRecord, jax.Array]:
+    """After a step: record a finished episode and, if one ended, draw the next task among those starting in the
+    car's valley without moving the car (ALGORITHMS.md §1). Returns (env_state, record, episode_ended)."""
+    ended = terminated | truncated
+    rec = record_episode(rec, ended, env_state.time, env_state.task, terminated)
+    nxt = draw_task(key, jnp.asarray(env.tasks), env.valley_index(env_state.position), allowed)
+    switched = env.set_task(env_state, nxt)
+    env_state = jax.tree.map(lambda a, b: jnp.where(ended, a, b), switched, env_state)
+    return env_state, rec, ended
+
+
+# ----------------------------------------------------------------------------------------------- results
+@dataclasses.dataclass
+class TaskResults:
+    """Per lane (seed) records of the first n_episodes episodes. steps_per_episode is float with NaN where an
+    episode did not finish within the step cap."""
+
+    config: Any
+    seeds: list[int]
+    steps_per_episode: np.ndarray  # (n_seeds, n_episodes) float64
+    tasks: np.ndarray  # (n_seeds, n_episodes) int32
+    solved: np.ndarray  # (n_seeds, n_episodes) bool
+    total_steps: int  # steps each lane ran
+    timings: dict[str, float]
+    label: str = ""
+
+    def save(self, folder: str | Path) -> None:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        results_io.write_json(folder / results_io.CONFIG_FILE, {
+            "config": to_dict(self.config), "seeds": self.seeds, "timings": self.timings, "label": self.label,
+            "total_steps": self.total_steps, "run": results_io.run_info(),
+        })
+        results_io.write_npz(folder / results_io.METRICS_FILE, {
+            "steps_per_episode": self.steps_per_episode, "tasks": self.tasks, "solved": self.solved,
+        })
+
+
+def load_task_results(folder: str | Path, config=None) -> TaskResults:
+    folder = Path(folder)
+    meta = results_io.read_json(folder / results_io.CONFIG_FILE)
+    arr = results_io.read_npz(folder / results_io.METRICS_FILE)
+    return TaskResults(
+        config=config if config is not None else meta["config"], seeds=list(meta["seeds"]),
+        steps_per_episode=arr["steps_per_episode"], tasks=arr["tasks"], solved=arr["solved"],
+        total_steps=int(meta["total_steps"]), timings=meta["timings"], label=meta.get("label", ""),
+    )
+
+
+def run_lanes(
+    chunk_fn: Callable, carry, consts, n_episodes: int, chunk_steps: int, cap: int, progress: bool, label: str
+):
+    """Host loop shared by both agents: call the jitted chunk until every lane has `n_episodes` episodes (or the
+    step cap). chunk_fn(carry, consts) -> carry; carry.record is the lanes' EpisodeRecord. Returns
+    (carry, total_steps, timings)."""
+    t0 = time.perf_counter()
+    timings = {"compile_s": 0.0, "run_s": 0.0}
+    steps = 0
+    while steps < cap:
+        tc = time.perf_counter()
+        carry = chunk_fn(carry, consts)
+        counts = np.asarray(jax.device_get(carry.record.count))
+        timings["compile_s" if steps == 0 else "run_s"] += time.perf_counter() - tc
+        steps += chunk_steps
+        if progress:
+            print(f"[{label}] step {steps:>9d}  episodes min {counts.min():5d} mean {counts.mean():7.1f} "
+                  f"of {n_episodes}  ({time.perf_counter() - t0:6.1f} s)", flush=True)
+        if counts.min() >= n_episodes:
+            break
+    timings["total_s"] = time.perf_counter() - t0
+    n_lanes = int(np.asarray(carry.record.count).shape[0])
+    timings["lane_steps_per_s"] = n_lanes * steps / max(timings["total_s"], 1e-9)
+    timings["steps_per_s_after_compile"] = (
+        n_lanes * (steps - chunk_steps) / timings["run_s"] if timings["run_s"] > 0 else float("nan")
+    )
+    return carry, steps, timings
+
+
+def records_to_arrays(rec: EpisodeRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rec = jax.device_get(rec)
+    lengths = np.asarray(rec.lengths).astype(np.float64)
+    lengths[lengths == 0] = np.nan
+    return lengths, np.asarray(rec.tasks), np.asarray(rec.solved)
+
+
+# ----------------------------------------------------------------------------------------------- snapshots
+@struct.dataclass
+class Skills:
+    """The frozen skills of one lane (stack along a leading lane axis)."""
+
+    table: SkillTable
+    option_offsets: jax.Array  # (O, tilings, d)
+    option_w: jax.Array  # (O, n_actions, tilings, tiles)
+
+
+def read_snapshot(snapshot: str | Path | dict) -> dict[str, np.ndarray]:
+    """A snapshot written by `run_development` (path) or the same dict of arrays; clear error when missing."""
+    if isinstance(snapshot, dict):
+        return snapshot
+    path = Path(snapshot)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"development snapshot {path} not found: run imrl_jax.agents.development.run_or_load(...) with this "
+            "step in DevelopmentConfig.snapshot_steps (it writes <folder>/snapshot_<step>.npz)"
+        )
+    from imrl_jax.agents.development import load_snapshot
+
+    return load_snapshot(path)
+
+
+def skills_from_snapshot(snap: dict[str, np.ndarray], index: int, config: TaskConfig, name: str = "snapshot"):
+    """Host side: the skills of development seed `index` as numpy arrays, checked against `config`."""
+    missing = [k for k in ("option_w", "option_offsets", *(f"table/{f}" for f in TABLE_FIELDS)) if k not in snap]
+    if missing:
+        raise ValueError(f"{name} lacks {missing}; is it a snapshot written by run_development?")
+    n_seeds = int(snap["option_w"].shape[0])
+    if not 0 <= index < n_seeds:
+        raise ValueError(f"{name} holds {n_seeds} development seeds, seed index {index} requested")
+    w = np.asarray(snap["option_w"][index])
+    off = np.asarray(snap["option_offsets"][index])
+    oc = config.options
+    tiles = math.prod(n + 1 for n in oc.resolutions)
+    env = MultiValley(config.n_valleys)
+    want_w = (env.n_actions, oc.n_tilings, tiles)
+    if w.ndim != 4 or w.shape[1:] != want_w:
+        raise ValueError(
+            f"{name}: option_w per seed has shape {w.shape}, the config's option CMAC needs (O, *{want_w}) "
+            f"(resolutions {oc.resolutions}, {oc.n_tilings} tilings, {env.n_actions} actions): snapshot/config "
+            "mismatch"
+        )
+    if off.shape != (w.shape[0], oc.n_tilings, env.obs_dim):
+        raise ValueError(f"{name}: option_offsets per seed has shape {off.shape}, expected "
+                         f"{(w.shape[0], oc.n_tilings, env.obs_dim)}: snapshot/config mismatch")
+    table = {f: np.asarray(snap[f"table/{f}"][index]) for f in TABLE_FIELDS}
+    if table["option_src"].shape != (w.shape[0],):
+        raise ValueError(f"{name}: the skill table has {table['option_src'].shape} option slots but option_w has "
+                         f"{w.shape[0]}")
+    if table["nodes"].ndim != 2 or table["nodes"].shape[1] != env.obs_dim:
+        raise ValueError(f"{name}: table nodes have shape {table['nodes'].shape}, expected (N, {env.obs_dim})")
+    if not np.all(np.isfinite(table["nodes"][table["node_valid"]])):
+        raise ValueError(f"{name}: table nodes contain NaN or inf")
+    return table, off, w
+
+
+def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]]) -> Skills:
+    """Stack lanes, trimming the node and option capacities to what some lane uses (a smaller nearest-node search
+    and smaller value tables; nodes and skills are filled from index 0 by `options.build`)."""
+    n_nodes = max(1, max(int(np.flatnonzero(t["node_valid"]).max(initial=-1)) + 1 for t, _, _ in parts))
+    n_opts = max(1, max(int(np.flatnonzero(t["option_valid"]).max(initial=0)) + 1 for t, _, _ in parts))
+    tables, offs, ws = [], [], []
+    for t, off, w in parts:
+        tables.append(SkillTable(
+            nodes=jnp.asarray(t["nodes"][:n_nodes], jnp.float32),
+            node_cluster=jnp.asarray(t["node_cluster"][:n_nodes], jnp.int32),
+            node_valid=jnp.asarray(t["node_valid"][:n_nodes], bool),
+            option_src=jnp.asarray(t["option_src"][:n_opts], jnp.int32),
+            option_dst=jnp.asarray(t["option_dst"][:n_opts], jnp.int32),
+            option_valid=jnp.asarray(t["option_valid"][:n_opts], bool),
+        ))
+        offs.append(jnp.asarray(off[:n_opts], jnp.float32))
+        ws.append(jnp.asarray(w[:n_opts], jnp.float32))
+    return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws))
+
+
+# ----------------------------------------------------------------------------------------------- device
+@struct.dataclass
+class TaskState:
+    """What one lane carries through the scan."""
+
+    env_state: EnvState
+    s: jax.Array  # (d,) scaled state
+    cluster: jax.Array  # () int32 c(s), cached from the previous step's search
+    choice: jax.Array  # () int32 running choice: skill slot < O, or O + a for the primitive fallback a
+    need_choice: jax.Array  # () bool
+    s_start: jax.Array  # (d,) where the running choice was made
+    smdp: SMDPReturn  # discounted external return of the running choice
+    option_w: jax.Array  # (O, n_actions, tilings, tiles) skill values (keep learning)
+    top_cmac: cmac.CMACParams  # one coding per task
+    top_w: jax.Array  # (n_tasks, O + n_actions, tilings, tiles)
+    key: jax.Array
+    record: EpisodeRecord
+
+
+class TaskAgent:
+    """Device side of the skill agent for one config and one option capacity O; all methods are pure."""
+
+    def __init__(self, config: TaskConfig, n_options: int):
+        self.config = config
+        self.env = MultiValley(config.n_valleys)
+        self.params = config.env
+        self.bounds = self.env.bounds
+        self.n_options = int(n_options)
+        self.n_choices = self.n_options + self.env.n_actions
+        self._chunk = jax.jit(jax.vmap(self._scan_chunk, in_axes=(0, 0)))
+
+    def init(self, key: jax.Array, skills: Skills) -> TaskState:
+        c = self.config
+        k_top, k_env, k_run = jax.random.split(key, 3)
+        top_cmac = cmac.make(k_top, c.top_resolutions, c.options.n_tilings, n_codings=self.env.n_tasks)
+        obs, env_state = first_task(self.env, k_env, self.params, allowed_tasks(c))
+        s = scale(obs, self.bounds)
+        return TaskState(
+            env_state=env_state, s=s, cluster=options.nearest_cluster(skills.table, s),
+            choice=jnp.zeros((), jnp.int32), need_choice=jnp.asarray(True), s_start=s, smdp=qlearning.smdp_start(),
+            option_w=skills.option_w, top_cmac=top_cmac,
+            top_w=cmac.init_weights(top_cmac, self.n_choices, c.top_init_value), key=k_run,
+            record=record_init(c.n_episodes),
+        )
+
+    def choices_available(self, table: SkillTable, cluster: jax.Array) -> jax.Array:
+        """(O + n_actions,) bool: the skills starting in `cluster` (never exploration); the primitive actions
+        only where there is no such skill."""
+        skills = options.available_in_cluster(table, cluster).at[options.EXPLORATION].set(False)
+        prim = jnp.broadcast_to(~jnp.any(skills), (self.env.n_actions,))
+        return jnp.concatenate([skills, prim])
+
+    def agent_step(self, st: TaskState, skills: Skills) -> TaskState:
+        c = self.config
+        q = c.qlearning
+        table = skills.table
+        opt_cmac = cmac.CMACParams(skills.option_offsets, c.options.resolutions, c.options.n_tilings)
+        k_next, k_choice, k_eps, k_task = jax.random.split(st.key, 4)
+        task = st.env_state.task
+
+        # 1. Choose where the last choice ended.
+        avail = self.choices_available(table, st.cluster)
+        q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, task)
+        chosen = qlearning.epsilon_greedy(k_choice, q_top, q.epsilon, avail)
+        choice = jnp.where(st.need_choice, chosen, st.choice)
+        s_start = jnp.where(st.need_choice, st.s, st.s_start)
+        smdp = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), qlearning.smdp_start(), st.smdp)
+
+        # 2. The choice acts.
+        is_skill = choice < self.n_options
+        opt = jnp.where(is_skill, choice, options.EXPLORATION)
+        q_opt = cmac.q_values(opt_cmac, st.option_w, st.s, opt)
+        action = jnp.where(is_skill, qlearning.epsilon_greedy(k_eps, q_opt, q.epsilon), choice - self.n_options)
+
+        # 3. The domain steps.
+        obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
+        s_next = scale(obs, self.bounds)
+        cluster_next = options.nearest_cluster(table, s_next)
+
+        # 4. The running skill learns from its pseudo-reward only.
+        outcome = options.outcome_in_cluster(table, opt, cluster_next)
+        skill_ended = cluster_next != table.option_src[opt]
+        r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
+        y_o = qlearning.one_step_target(r_o, cmac.q_values(opt_cmac, st.option_w, s_next, opt), skill_ended, q.gamma)
+        lr_o = jnp.where(is_skill & c.learn_options, q.lr, 0.0)
+        option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
+
+        # 5. Top level: SMDP Q-learning on the external reward of this task.
+        smdp = qlearning.smdp_accumulate(smdp, reward, q.gamma)
+        ended = jnp.where(is_skill, skill_ended, True) | terminated | truncated
+        avail_next = self.choices_available(table, cluster_next)
+        q_top_next = cmac.q_values(st.top_cmac, st.top_w, s_next, task)
+        y_top = qlearning.smdp_target(smdp, q_top_next, terminated, avail_next)
+        top_w = cmac.update(st.top_cmac, st.top_w, s_start, choice, y_top, jnp.where(ended, q.lr, 0.0), task)
+
+        # 6. The continuing protocol.
+        env_state, record, _ = continue_protocol(self.env, k_task, env_state, terminated, truncated, st.record,
+                                                 allowed_tasks(c))
+        return st.replace(
+            env_state=env_state, s=s_next, cluster=cluster_next, choice=choice, need_choice=ended, s_start=s_start,
+            smdp=smdp, option_w=option_w, top_w=top_w, key=k_next, record=record,
+        )
+
+    def _scan_chunk(self, st: TaskState, skills: Skills) -> TaskState:
+        st, _ = jax.lax.scan(lambda carry, _: (self.agent_step(carry, skills), None), st, None,
+                             length=self.config.chunk_steps)
+        return st
+
+    def run_chunk(self, st: TaskState, skills: Skills) -> TaskState:
+        return self._chunk(st, skills)
+
+
+def run_tasks_batch(
+    config: TaskConfig,
+    sources: Sequence[tuple[str | Path | dict, Sequence[int], Sequence[int]]],
+    labels: Sequence[str] | None = None,
+    progress: bool = True,
+) -> list[TaskResults]:
+    """Several task-phase runs in one vmapped call (all their lanes advance together).
+
+    sources: per run (snapshot, seeds, snapshot_indices): lane k of a run uses development seed
+    snapshot_indices[k] of the snapshot and the RNG seed seeds[k]. Returns one TaskResults per run.
+    """
+    if not sources:
+        raise ValueError("sources must not be empty")
+    labels = list(labels) if labels is not None else [f"run{i}" for i in range(len(sources))]
+    parts, keys, sizes = [], [], []
+    for (snapshot, seeds, idx), lab in zip(sources, labels, strict=True):
+        seeds, idx = [int(s) for s in seeds], [int(i) for i in idx]
+        if not seeds or len(seeds) != len(idx):
+            raise ValueError(f"{lab}: seeds and snapshot indices must be non-empty and of equal length")
+        snap = read_snapshot(snapshot)
+        name = str(snapshot) if not isinstance(snapshot, dict) else f"snapshot of {lab}"
+        parts += [skills_from_snapshot(snap, i, config, name) for i in idx]
+        keys += [jax.random.PRNGKey(s) for s in seeds]
+        sizes.append(seeds)
+    skills = stack_skills(parts)
+    agent = TaskAgent(config, int(skills.option_w.shape[1]))
+    carry = jax.vmap(agent.init)(jnp.stack(keys), skills)
+    carry, steps, timings = run_lanes(agent.run_chunk, carry, skills, config.n_episodes, config.chunk_steps,
+                                      step_cap(config), progress, "tasks " + "+".join(labels))
+    lengths, tasks, solved = records_to_arrays(carry.record)
+    out, start = [], 0
+    for seeds, lab in zip(sizes, labels, strict=True):
+        sl = slice(start, start + len(seeds))
+        out.append(TaskResults(config=config, seeds=seeds, steps_per_episode=lengths[sl], tasks=tasks[sl],
+                               solved=solved[sl], total_steps=steps, timings=dict(timings), label=lab))
+        start += len(seeds)
+    return out
+
+
+def run_tasks(
+    config: TaskConfig,
+    snapshot: str | Path | dict,
+    seeds: Sequence[int] = (0,),
+    snapshot_indices: Sequence[int] | None = None,
+    progress: bool = True,
+) -> TaskResults:
+    """The task phase over the skills of a development snapshot, one lane per seed (vmapped).
+
+    Lane k uses development seed snapshot_indices[k] (default k) and RNG seed seeds[k].
+    Returns TaskResults with steps_per_episode (n_seeds, n_episodes).
+    """
+    seeds = [int(s) for s in seeds]
+    idx = list(range(len(seeds))) if snapshot_indices is None else [int(i) for i in snapshot_indices]
+    return run_tasks_batch(config, [(snapshot, seeds, idx)], ["skills"], progress)[0]
+
+
+# ----------------------------------------------------------------------------------------------- reference line
+def pumping_action(env: MultiValley, state: EnvState, brake_speed) -> jax.Array:
+    """A hand-made controller for the current task (the reference line of Fig. 7). The dynamics are separable per
+    axis and every action pushes both axes, so each axis is controlled on its own: an axis whose valley differs
+    from the target's pumps energy (push along the velocity, toward the target when at rest) until it crosses;
+    an axis already in the target valley brakes (push against the velocity) while its speed exceeds
+    `brake_speed`, else pushes toward the target centre."""
+    target = jnp.asarray(env.tasks)[state.task, 1]
+    centre = env.valley_centre(target)
+    p, v = state.position, state.velocity
+    here = env.valley_index(p)
+    n = env.n_valleys
+    axis_here = jnp.stack([here % n, here // n])
+    axis_target = jnp.stack([target % n, target // n])
+    toward = jnp.sign(centre - p)
+    pump = jnp.where(v != 0, jnp.sign(v), toward)
+    settle = jnp.where(jnp.abs(v) > brake_speed, -jnp.sign(v), toward)
+    push = jnp.where(axis_here != axis_target, pump, settle)
+    push = jnp.where(push == 0, 1.0, push)
+    # ACTIONS rows: bit 0 = east (+x), bit 1 = south (−y).
+    return ((push[0] > 0).astype(jnp.int32) + 2 * (push[1] < 0).astype(jnp.int32)).astype(jnp.int32)
+
+
+def controller_steps(env: MultiValley, key: jax.Array, task, brake_speed, max_steps: int = 10_000) -> jax.Array:
+    """Steps the controller needs for `task` from a random rest start in its floor: () int32 (max_steps if it
+    never succeeds)."""
+    params = EnvParams(max_steps_in_episode=max_steps)
+    _, state = env.reset(key, params, task)
+
+    def body(carry):
+        st, _, n = carry
+        _, st, _, term, _, _ = env.step(key, st, pumping_action(env, st, brake_speed), params)
+        return st, term, n + 1
+
+    def cond(carry):
+        return ~carry[1] & (carry[2] < max_steps)
+
+    _, _, n = jax.lax.while_loop(cond, body, (state, jnp.asarray(False), jnp.zeros((), jnp.int32)))
+    return n
+
+
+def estimate_optimal_steps(
+    n_valleys: int = 2, n_starts: int = 200, brake_speeds: Sequence[float] = (0.0, 0.005, 0.01, 0.02, 0.03),
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Mean steps per task of the best hand-made controller (`pumping_action`, best `brake_speed` per task) over
+    `n_starts` random rest starts in the start floor, as the protocol's episodes mostly start there. An upper bound
+    on the optimum. Returns {"per_task": (T,), "mean": float, "brake_speed": (T,)}."""
+    env = MultiValley(n_valleys)
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_starts)
+    f = jax.jit(jax.vmap(jax.vmap(jax.vmap(lambda k, t, b: controller_steps(env, k, t, b),
+                                           in_axes=(0, None, None)), in_axes=(None, 0, None)),
+                         in_axes=(None, None, 0)))
+    steps = np.asarray(f(keys, jnp.arange(env.n_tasks), jnp.asarray(brake_speeds, jnp.float32)))  # (B, T, n)
+    mean = steps.mean(axis=-1)  # (B, T)
+    best = mean.argmin(axis=0)
+    per_task = mean[best, np.arange(env.n_tasks)]
+    return {"per_task": per_task, "mean": float(per_task.mean()),
+            "brake_speed": np.asarray(brake_speeds)[best], "all": mean}

@@ -1,0 +1,70 @@
+"""The "No skills" baseline: learning on an easy task, the Q-learning update, vmap consistency, bad input."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imrl_jax.agents.flat import FlatAgent, FlatConfig, run_flat
+from imrl_jax.envs.multivalley import EnvParams
+from imrl_jax.learn import cmac
+
+# An easy pair of tasks, (0, 1) and (1, 0): reach the neighbouring valley at any speed (a mountain-car crossing);
+# the learner keeps the paper's CMAC, ε, γ and lr.
+EASY = FlatConfig(
+    n_episodes=60, chunk_steps=5_000, task_subset=(0, 3),
+    env=EnvParams(goal_speed=1.0, floor_half_width=math.pi / 3, max_steps_in_episode=3_000),
+)
+
+
+def test_flat_agent_improves_on_an_easy_task():
+    res = run_flat(EASY, seeds=[0], progress=False)
+    x = res.steps_per_episode[0]
+    assert np.all(np.isfinite(x))
+    assert set(np.unique(res.tasks).tolist()) <= {0, 3}
+    first, last = x[:10].mean(), x[-10:].mean()
+    assert last < 0.5 * first, (first, last)
+
+
+def test_one_step_is_the_q_learning_update():
+    cfg = FlatConfig(n_episodes=2, chunk_steps=10)
+    agent = FlatAgent(cfg)
+    st = agent.init(jax.random.PRNGKey(3))
+    new = jax.jit(agent.agent_step)(st)
+    task = int(st.env_state.task)
+    # Replay the step by hand: the action is the one whose value changed.
+    q_before = np.asarray(cmac.q_values(st.w_cmac, st.w, st.s, task))
+    q_after = np.asarray(cmac.q_values(st.w_cmac, new.w, st.s, task))
+    changed = np.flatnonzero(~np.isclose(q_before, q_after))
+    assert len(changed) == 1
+    a = int(changed[0])
+    # Init 0 everywhere, a non-terminal step: target −1 + γ·0, reached exactly with lr 1.
+    assert q_after[a] == pytest.approx(-1.0, abs=1e-5)
+    _, st2, *_ = agent.env.step(None, st.env_state, jnp.asarray(a), agent.params)
+    np.testing.assert_allclose(np.asarray(new.env_state.position), np.asarray(st2.position))
+    # Only the current task's coding changed.
+    other = np.delete(np.arange(agent.env.n_tasks), task)
+    np.testing.assert_array_equal(np.asarray(new.w)[other], np.asarray(st.w)[other])
+
+
+def test_vmap_gives_the_numbers_of_a_single_lane():
+    cfg = FlatConfig(n_episodes=3, chunk_steps=500, env=EnvParams(max_steps_in_episode=500))
+    both = run_flat(cfg, seeds=[4, 5], progress=False)
+    alone = run_flat(cfg, seeds=[5], progress=False)
+    np.testing.assert_array_equal(both.steps_per_episode[1], alone.steps_per_episode[0])
+    np.testing.assert_array_equal(both.tasks[1], alone.tasks[0])
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="resolutions"):
+        FlatConfig(resolutions=(7, 7, 5))
+    with pytest.raises(ValueError, match="chunk_steps"):
+        FlatConfig(chunk_steps=0)
+    with pytest.raises(ValueError, match="n_valleys"):
+        FlatConfig(n_valleys=1)
+    with pytest.raises(TypeError, match="env"):
+        FlatConfig(env={"goal_speed": 0.03})
+    with pytest.raises(ValueError, match="distinct"):
+        run_flat(FlatConfig(n_episodes=1), seeds=[1, 1], progress=False)

@@ -1,0 +1,245 @@
+"""The task phase: the continuing protocol on hand-made states, the skill agent on a hand-made snapshot and on a
+development snapshot made here, and the reference controller."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imrl_jax.agents import tasks as T
+from imrl_jax.agents.development import DevelopmentConfig, OGAHCConfig, run_development
+from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
+from imrl_jax.envs.scaling import scale
+from imrl_jax.learn import cmac
+from imrl_jax.learn.options import OptionConfig
+
+ENV = MultiValley(2)
+ADJACENT = [(0, 1), (1, 0), (0, 2), (2, 0), (1, 3), (3, 1), (2, 3), (3, 2)]
+
+
+def handmade_snapshot(n_seeds=2, grid=8, n_options=12, n_nodes=80, skills=ADJACENT):
+    """4 clusters = the 4 valleys (nodes on a grid of cell centres at rest, so c(s) is the valley of s), one skill
+    per ordered pair of adjacent valleys in slots 1..8, fresh option values (−100)."""
+    low, high = ENV.bounds
+    g = low[0] + (np.arange(grid) + 0.5) / grid * (high[0] - low[0])
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    pos = np.stack([xx.ravel(), yy.ravel()], 1)
+    nodes = np.asarray(scale(np.concatenate([pos, np.zeros_like(pos)], 1), ENV.bounds))
+    n = len(nodes)
+    tab_nodes = np.zeros((n_nodes, 4), np.float32)
+    tab_nodes[:n] = nodes
+    cl = np.full(n_nodes, -1, np.int32)
+    cl[:n] = np.asarray(ENV.valley_index(pos))
+    nv = np.zeros(n_nodes, bool)
+    nv[:n] = True
+    src = np.full(n_options, -1, np.int32)
+    dst = src.copy()
+    ov = np.zeros(n_options, bool)
+    ov[0] = True
+    for k, (a, b) in enumerate(skills):
+        src[k + 1], dst[k + 1], ov[k + 1] = a, b, True
+    p = cmac.make(jax.random.PRNGKey(0), (7, 7, 5, 5), 10, n_options)
+    w = np.asarray(cmac.init_weights(p, 4, -100.0))
+
+    def rep(x):
+        return np.repeat(x[None], n_seeds, 0)
+
+    return {
+        "option_w": rep(w), "option_offsets": rep(np.asarray(p.offsets)),
+        "table/nodes": rep(tab_nodes), "table/node_cluster": rep(cl), "table/node_valid": rep(nv),
+        "table/option_src": rep(src), "table/option_dst": rep(dst), "table/option_valid": rep(ov),
+        "n_seeds": np.asarray(n_seeds),
+    }
+
+
+def _state(pos, vel, task, time=0):
+    return EnvState(position=jnp.asarray(pos, jnp.float32), velocity=jnp.asarray(vel, jnp.float32),
+                    time=jnp.asarray(time, jnp.int32), task=jnp.asarray(task, jnp.int32))
+
+
+def _task_index(i, j):
+    return int(np.flatnonzero((ENV.tasks[:, 0] == i) & (ENV.tasks[:, 1] == j))[0])
+
+
+# ------------------------------------------------------------------------------------------------ protocol
+def test_success_keeps_the_car_and_draws_a_task_from_the_success_valley():
+    params = EnvParams()
+    task = _task_index(0, 1)
+    centre = np.asarray(ENV.valley_centre(1))
+    st = _state(centre, [0.0, 0.0], task, time=41)
+    rec = T.record_init(4)
+    for k in range(20):
+        _, st2, r, term, trunc, _ = ENV.step(None, st, jnp.asarray(1), params)
+        assert bool(term) and not bool(trunc) and float(r) == -1.0
+        new, rec2, ended = T.continue_protocol(ENV, jax.random.PRNGKey(k), st2, term, trunc, rec)
+        assert bool(ended)
+        np.testing.assert_array_equal(np.asarray(new.position), np.asarray(st2.position))  # the car stays
+        np.testing.assert_array_equal(np.asarray(new.velocity), np.asarray(st2.velocity))
+        assert int(ENV.tasks[int(new.task), 0]) == 1  # a task starting in the success valley
+        assert int(new.time) == 0
+        assert int(rec2.count) == 1 and int(rec2.lengths[0]) == 42 and bool(rec2.solved[0])
+        assert int(rec2.tasks[0]) == task
+
+
+def test_timeout_draws_from_the_valley_the_car_is_in_even_off_its_floor():
+    params = EnvParams(max_steps_in_episode=5)
+    task = _task_index(0, 1)
+    # Valley 2 (x low, y high), near the ridge: outside every floor.
+    pos = [np.asarray(ENV.valley_centre(2))[0] + 0.7, np.asarray(ENV.valley_centre(2))[1] - 0.7]
+    assert int(ENV.valley_index(jnp.asarray(pos))) == 2
+    st = _state(pos, [0.0, 0.0], task)
+    rec = T.record_init(3)
+    key = jax.random.PRNGKey(3)
+    for step in range(5):
+        _, st, _, term, trunc, _ = ENV.step(None, st, jnp.asarray(step % 4), params)
+        assert not bool(term)
+        st, rec, ended = T.continue_protocol(ENV, key, st, term, trunc, rec)
+        assert bool(ended) == (step == 4)
+    valley_now = int(ENV.valley_index(st.position))
+    assert not bool(ENV.in_floor(st.position, valley_now))
+    assert int(ENV.tasks[int(st.task), 0]) == valley_now
+    assert int(rec.count) == 1 and int(rec.lengths[0]) == 5 and not bool(rec.solved[0])
+
+
+def test_next_task_is_uniform_among_the_tasks_of_the_current_valley():
+    keys = jax.random.split(jax.random.PRNGKey(0), 6000)
+    table = jnp.asarray(ENV.tasks)
+    for valley in range(4):
+        draws = np.asarray(jax.vmap(lambda k, v=valley: T.draw_task(k, table, v))(keys))
+        assert np.all(ENV.tasks[draws, 0] == valley)
+        counts = np.bincount(draws, minlength=ENV.n_tasks)[ENV.tasks[:, 0] == valley]
+        assert len(counts) == 3
+        # 3 equally likely tasks: each count is Binomial(6000, 1/3), sd ≈ 36.5; allow 5 sd.
+        assert np.all(np.abs(counts - 2000) < 5 * 36.5), counts
+
+
+def test_task_subset_restricts_the_draw():
+    allowed = jnp.zeros(ENV.n_tasks, bool).at[jnp.asarray([0, 3])].set(True)  # (0, 1) and (1, 0)
+    keys = jax.random.split(jax.random.PRNGKey(1), 200)
+    table = jnp.asarray(ENV.tasks)
+    from_1 = np.asarray(jax.vmap(lambda k: T.draw_task(k, table, 1, allowed))(keys))
+    assert set(from_1.tolist()) == {3}
+    from_2 = np.asarray(jax.vmap(lambda k: T.draw_task(k, table, 2, allowed))(keys))  # none starts in 2
+    assert set(from_2.tolist()) == {0, 3}
+    with pytest.raises(ValueError, match="task_subset"):
+        T.TaskConfig(task_subset=(0, 12))
+
+
+def test_record_keeps_the_first_episodes_and_counts_all():
+    rec = T.record_init(2)
+    for length in (5, 7, 9):
+        rec = T.record_episode(rec, jnp.asarray(True), length, 1, jnp.asarray(False))
+        rec = T.record_episode(rec, jnp.asarray(False), 100, 2, jnp.asarray(True))  # no episode end: no-op
+    assert int(rec.count) == 3
+    np.testing.assert_array_equal(np.asarray(rec.lengths), [5, 7])
+
+
+# ------------------------------------------------------------------------------------------------ skill agent
+SMALL = T.TaskConfig(n_episodes=3, env=EnvParams(max_steps_in_episode=300), chunk_steps=300)
+
+
+def test_choices_mask_out_exploration_and_fall_back_to_primitives_only_without_skills():
+    snap = handmade_snapshot(1, skills=ADJACENT[:6])  # valley 3 -> nothing? (3, 1) is slot 6; (2, 3),(3, 2) gone
+    skills = T.stack_skills([T.skills_from_snapshot(snap, 0, SMALL)])
+    agent = T.TaskAgent(SMALL, int(skills.option_w.shape[1]))
+    table = jax.tree.map(lambda x: x[0], skills.table)
+    src = np.asarray(table.option_src)
+    for cluster in range(4):
+        m = np.asarray(agent.choices_available(table, jnp.asarray(cluster)))
+        o = agent.n_options
+        assert not m[0]  # the exploration option is removed
+        np.testing.assert_array_equal(m[1:o], (src[1:] == cluster) & np.asarray(table.option_valid)[1:])
+        assert np.all(m[o:] == (not m[:o].any()))
+    # A cluster without skills (and the empty table's −1) offers exactly the 4 primitives.
+    m = np.asarray(agent.choices_available(table, jnp.asarray(7)))
+    assert not m[: agent.n_options].any() and m[agent.n_options:].all()
+
+
+def test_a_skill_chosen_in_valley_0_starts_in_valley_0():
+    snap = handmade_snapshot(1)
+    skills = T.stack_skills([T.skills_from_snapshot(snap, 0, SMALL)])
+    one = jax.tree.map(lambda x: x[0], skills)
+    agent = T.TaskAgent(SMALL, int(skills.option_w.shape[1]))
+    src = np.asarray(one.table.option_src)
+
+    def first_choice(key, valley):
+        st = agent.init(key, one)
+        pos = ENV.valley_centre(valley)
+        env_state = st.env_state.replace(position=pos, velocity=jnp.zeros(2))
+        s = scale(ENV.get_obs(env_state), ENV.bounds)
+        from imrl_jax.learn import options
+
+        st = st.replace(env_state=env_state, s=s, cluster=options.nearest_cluster(one.table, s))
+        return agent.agent_step(st, one).choice
+
+    keys = jax.random.split(jax.random.PRNGKey(5), 64)
+    choose = jax.jit(jax.vmap(first_choice, in_axes=(0, None)))
+    for valley in range(4):
+        chosen = np.asarray(choose(keys, jnp.asarray(valley)))
+        assert np.all(chosen < agent.n_options)
+        assert np.all(src[chosen] == valley)
+        assert len(set(chosen.tolist())) == 2  # both skills leaving the valley get picked (ties are random)
+
+
+@pytest.fixture(scope="module")
+def two_lanes():
+    return T.run_tasks(SMALL, handmade_snapshot(2), seeds=[0, 1], progress=False)
+
+
+def test_skill_agent_runs_and_follows_the_protocol(two_lanes):
+    res = two_lanes
+    x = res.steps_per_episode
+    assert x.shape == (2, SMALL.n_episodes)
+    assert np.all(np.isfinite(x)) and np.all((x >= 1) & (x <= SMALL.max_episode_steps))
+    assert np.all(res.solved == (x < SMALL.max_episode_steps))
+    for lane in range(2):
+        for k in range(SMALL.n_episodes - 1):
+            if res.solved[lane, k]:  # after a success the next task starts in the success valley
+                assert ENV.tasks[res.tasks[lane, k + 1], 0] == ENV.tasks[res.tasks[lane, k], 1]
+
+
+def test_vmap_gives_the_numbers_of_a_single_lane(two_lanes):
+    both = two_lanes
+    alone = T.run_tasks(SMALL, handmade_snapshot(2), seeds=[1], snapshot_indices=[1], progress=False)
+    np.testing.assert_array_equal(both.steps_per_episode[1], alone.steps_per_episode[0])
+    np.testing.assert_array_equal(both.tasks[1], alone.tasks[0])
+
+
+def test_bad_input_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="snapshot"):
+        T.run_tasks(SMALL, tmp_path / "snapshot_10000.npz", seeds=[0], progress=False)
+    snap = handmade_snapshot(1)
+    wrong = dataclasses.replace(SMALL, options=OptionConfig(resolutions=(5, 5, 5, 5)))
+    with pytest.raises(ValueError, match="mismatch"):
+        T.run_tasks(wrong, snap, seeds=[0], progress=False)
+    with pytest.raises(ValueError, match="development seeds"):
+        T.run_tasks(SMALL, snap, seeds=[0, 1], progress=False)
+    with pytest.raises(ValueError, match="lacks"):
+        T.run_tasks(SMALL, {"option_w": snap["option_w"]}, seeds=[0], progress=False)
+    with pytest.raises(ValueError, match="n_episodes"):
+        T.TaskConfig(n_episodes=0)
+
+
+def test_from_a_development_snapshot(tmp_path):
+    dev = DevelopmentConfig(
+        total_steps=2_000, chunk_steps=1_000, window=500, capacity_nodes=128, capacity_options=8,
+        snapshot_steps=(2_000,), graph_steps=(), ogahc=OGAHCConfig(period=1_000, min_cluster_size=5),
+    )
+    run_development(dev, seeds=[0, 1], out=tmp_path, progress=False)
+    cfg = T.TaskConfig(n_episodes=2, env=EnvParams(max_steps_in_episode=200), chunk_steps=200)
+    res = T.run_tasks(cfg, tmp_path / "snapshot_2000.npz", seeds=[0, 1], progress=False)
+    assert res.steps_per_episode.shape == (2, 2)
+    assert np.all((res.steps_per_episode >= 1) & (res.steps_per_episode <= 200))
+
+
+# ------------------------------------------------------------------------------------------------ reference
+def test_controller_solves_every_task_faster_than_a_random_walk():
+    env = MultiValley(2)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    steps = np.asarray(jax.vmap(jax.vmap(lambda k, t: T.controller_steps(env, k, t, 0.01, 3_000),
+                                         in_axes=(0, None)), in_axes=(None, 0))(keys, jnp.arange(env.n_tasks)))
+    # Uniform random actions change valley about once per 2 700 steps (ALGORITHMS.md §1).
+    assert np.all(steps < 1_000), steps
+    assert np.all(steps > 10)
