@@ -187,6 +187,13 @@ def _set_rows(st: IFIGEState, u, rows) -> IFIGEState:
     )
 
 
+def _when(pred, fn, st: IFIGEState) -> IFIGEState:
+    """fn(st) if pred else st, as a while loop of at most one iteration. `lax.cond` on CPU gives its result a fresh
+    buffer, so the untaken identity branch copies the whole state every step (measured: 2-3x slower per transition
+    at 512 nodes); a while loop updates its carry in place."""
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.asarray(False), fn(c[1])), (pred, st))[1]
+
+
 def _settle(st: IFIGEState, x, active) -> IFIGEState:
     """Hand every exemplar to its nearest node after node x alone changed position (or was added); a no-op when
     `active` is False.
@@ -210,25 +217,32 @@ def _settle(st: IFIGEState, x, active) -> IFIGEState:
     closer = (d2_x < st.ex_d2) | ((d2_x == st.ex_d2) & (x < owner))
     incoming = active & (st.ex_time >= 0) & closer & (owner != x)
     # Most steps move nothing: skip the hand-over then (measured: about 2x faster on CPU than running it masked).
-    return jax.lax.cond(
-        jnp.any(out) | jnp.any(incoming),
-        lambda st: _hand_over(st, x, row, d2_row, nn_row, out, d2_x, incoming),
-        lambda st: st,
-        st,
-    )
+    moved = jnp.any(out) | jnp.any(incoming)
+    return _when(moved, lambda st: _hand_over(st, x, row, d2_row, nn_row, out, d2_x, incoming), st)
+
+
+def _newest(scores, n, m):
+    """Flat indices of the min(n, m) largest scores, largest first (ties: lower index), as `lax.top_k` orders
+    them; the rest of the (m,) result is 0. Repeated argmax: measured here, `top_k` over 12 800 entries took
+    about 3 ms on CPU, a few argmax passes take microseconds, and a hand-over rarely has more than a few newcomers."""
+
+    def pick(k, carry):
+        sc, idx = carry
+        j = jnp.argmax(sc).astype(jnp.int32)
+        return sc.at[j].set(-1), idx.at[k].set(j)
+
+    return jax.lax.fori_loop(0, jnp.minimum(n, m), pick, (scores, jnp.zeros((m,), jnp.int32)))[1]
 
 
 def _hand_over(st: IFIGEState, x, row, d2_row, nn_row, out, d2_x, incoming) -> IFIGEState:
     """The moving part of `_settle` (same arguments as computed there)."""
     c, m = st.ex_time.shape
     row_s, row_n, row_a, row_t, row_d2 = row
-    # Only the n_v newest newcomers can end up in x's row, so gather just those (top_k, skipped when there are
+    # Only the n_v newest newcomers can end up in x's row, so gather just those (`_newest`, no work when there are
     # none). No loop below reads a state array: XLA on CPU would copy the whole array on every step if one did.
     n_in = jnp.sum(incoming)
     scores = jnp.where(incoming, st.ex_time, -1).reshape(-1)
-    top = jax.lax.cond(
-        n_in > 0, lambda sc: jax.lax.top_k(sc, m)[1], lambda sc: jnp.zeros((m,), jnp.int32), scores
-    )
+    top = _newest(scores, n_in, m)
     tu, tj = top // m, top % m
     cand = (st.ex_s[:, tu, tj], st.ex_next[:, tu, tj], st.ex_action[tu, tj], st.ex_time[tu, tj], d2_x[tu, tj])
     cand_ok = (jnp.arange(m) < n_in) & (cand[3] >= 0)
@@ -295,7 +309,7 @@ def _split(st: IFIGEState, v, zeta) -> IFIGEState:
     full = st.n_nodes >= c
     do = need & ~full
     st = st.replace(overflow=st.overflow | (need & full))
-    return jax.lax.cond(do, lambda st: _do_split(st, v, s_v, mask, i, j), lambda st: st, st)
+    return _when(do, lambda st: _do_split(st, v, s_v, mask, i, j), st)
 
 
 def _do_split(st: IFIGEState, v, s_v, mask, i, j) -> IFIGEState:
