@@ -1,10 +1,13 @@
 """Figure 4 of the paper: IFIGE transition graphs of the 2D multi-valley after 20 000, 30 000 and 50 000 steps.
 
-For now the data come from uniform random exploration (one continuing run starting at rest at the centre of
-valley 0, ALGORITHMS.md §1); the developmental agent replaces this policy later. Nodes are coloured by the valley
-their position lies in and embedded in 2-D with Isomap on graph shortest-path distances.
+By default the graphs are the developmental agent's own (novelty, the run that Figure 5 uses: 10 seeds x 150 000
+steps, loaded from results/development/ when it is there, else run), drawn for one seed and coloured by valley and
+by OGAHC cluster. `--source random` grows them instead from uniform random exploration (one continuing run from
+rest at the centre of valley 0). Nodes are embedded in 2-D with Isomap on graph shortest-path distances.
 
-    .venv/bin/python experiments/fig4_graphs.py [--steps 20000 30000 50000] [--seed 0] [--out results/fig4]
+    .venv/bin/python experiments/fig4_graphs.py [--seed 0] [--out results/fig4]
+    .venv/bin/python experiments/fig4_graphs.py --source agent --seeds 4 --dev-steps 60000
+    .venv/bin/python experiments/fig4_graphs.py --source random [--steps 20000 30000 50000]
 """
 
 from __future__ import annotations
@@ -50,14 +53,39 @@ def node_valleys(env: MultiValley, nodes_scaled: np.ndarray) -> np.ndarray:
     return np.asarray(env.valley_index(raw[:, :2]))
 
 
+def from_agent(args) -> None:
+    """Fig. 4 from the developmental agent's graphs (kept at 20 000, 30 000 and 50 000 steps)."""
+    from imrl_jax.agents.development import DevelopmentConfig, run_or_load
+    from imrl_jax.analysis.figures import plot_agent_graphs
+
+    if not 0 <= args.seed < args.seeds:
+        raise SystemExit(f"--seed {args.seed} is not among the {args.seeds} seeds of the run")
+    cfg = DevelopmentConfig(total_steps=args.dev_steps, motivation=args.motivation)
+    res = run_or_load(cfg, range(args.seeds), root=args.runs)
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"fig4_agent_{args.motivation}_seed{args.seed}.png")
+    plot_agent_graphs(res, path, seed_index=args.seed)
+    for step in sorted(res.graphs):
+        rec = res.graphs[step][args.seed]
+        print(f"{step:>7} steps: {rec['nodes'].shape[0]} nodes, {len(set(rec['labels'].tolist()))} clusters")
+    print("wrote", path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, nargs="+", default=[20_000, 30_000, 50_000])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="results/fig4")
+    ap.add_argument("--source", choices=["agent", "random"], default="agent", help="whose exploration grows the graph")
+    ap.add_argument("--motivation", choices=["novelty", "prediction_error"], default="novelty")
+    ap.add_argument("--seeds", type=int, default=10, help="seeds of the development run (agent source)")
+    ap.add_argument("--dev-steps", type=int, default=150_000, help="length of the development run (agent source)")
+    ap.add_argument("--runs", default="results/development", help="where development runs are cached")
     args = ap.parse_args(argv)
     if any(s <= 0 for s in args.steps):
         ap.error("--steps must be positive")
+    if args.source == "agent":
+        return from_agent(args)
 
     import matplotlib
 

@@ -29,33 +29,6 @@ from imrl_jax.analysis import figures  # noqa: E402
 from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
 
 
-def plot_graphs(res, path: Path) -> None:
-    from imrl_jax.analysis.plots import plot_transition_graph
-    from imrl_jax.graph.transition_graph import TransitionGraph
-
-    steps = sorted(res.graphs)
-    if not steps:
-        return
-    fig, axes = plt.subplots(2, len(steps), figsize=(4 * len(steps), 8), squeeze=False)
-    for j, step in enumerate(steps):
-        rec = res.graphs[step][0]  # first seed
-        n = rec["nodes"].shape[0]
-        graph = TransitionGraph.from_edges(
-            rec["nodes"].astype(np.float64),
-            np.repeat(rec["edges"][0], rec["edge_counts"].astype(int)),
-            np.repeat(rec["edges"][1], rec["edge_counts"].astype(int)),
-            np.zeros(int(rec["edge_counts"].sum()), int),
-            1,
-        )
-        _, pos = plot_transition_graph(graph, rec["valley"], ax=axes[0, j], label_name="valley")
-        axes[0, j].set_title(f"{step} steps: {n} nodes, coloured by valley")
-        plot_transition_graph(graph, rec["labels"], ax=axes[1, j], positions=pos, label_name="cluster")
-        axes[1, j].set_title(f"coloured by OGAHC cluster ({len(set(rec['labels'].tolist()))})")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=4)
@@ -81,7 +54,7 @@ def main(argv=None):
 
     figures.plot_success({args.motivation: res}, out / "success.png")
     figures.plot_explore({args.motivation: res}, out / "explore.png")
-    plot_graphs(res, out / "graphs.png")
+    figures.plot_agent_graphs(res, out / "graphs.png")
 
     s = figures.success_summary(res)
     t = res.timings

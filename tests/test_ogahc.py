@@ -151,7 +151,7 @@ def test_two_cliques_joined_by_one_edge():
     counts = clique_counts(sizes)
     counts[0, 25] = counts[25, 0] = 1.0
     g = graph_from_counts(counts)
-    p = ogahc(g, "random_walk")
+    p = ogahc(g, "random_walk", min_cluster_size=20)
     assert p.n_clusters == 2
     for blk in blocks_of(sizes):  # each clique lies in one cluster, except perhaps one end of the bridge
         assert np.max(np.bincount(p.labels[blk])) >= len(blk) - 1
@@ -172,7 +172,7 @@ def test_four_blobs_on_a_ring():
             x, y = rng.choice(a), rng.choice(b)
             counts[x, y] = counts[y, x] = 1.0
     g = graph_from_counts(counts)
-    p = ogahc(g, "random_walk")
+    p = ogahc(g, "random_walk", min_cluster_size=20)
     assert p.n_clusters == 4
     owner = [np.bincount(p.labels[blk]).argmax() for blk in blocks]
     assert len(set(owner)) == 4
@@ -303,13 +303,13 @@ def test_second_invocation_same_partition_same_identities():
 def test_previously_separated_nodes_never_merge():
     rng = np.random.default_rng(7)
     g1 = two_cliques_graph(rng)
-    p1 = ogahc(g1, "random_walk")
+    p1 = ogahc(g1, "random_walk", min_cluster_size=20)
     assert p1.n_clusters == 2 and len(p1.established) == 2
     # now the cliques are densely joined: unconstrained they merge, constrained they stay apart
     counts = clique_counts((50,))
     g2 = graph_from_counts(counts, g1.nodes)
-    assert ogahc(g2, "random_walk").n_clusters == 1
-    p2 = ogahc(g2, "random_walk", previous=p1)
+    assert ogahc(g2, "random_walk", min_cluster_size=20).n_clusters == 1
+    p2 = ogahc(g2, "random_walk", previous=p1, min_cluster_size=20)
     assert p2.n_clusters == 2
     np.testing.assert_array_equal(p2.labels, p1.labels)  # identities carried over
 
@@ -317,7 +317,7 @@ def test_previously_separated_nodes_never_merge():
 def test_far_new_nodes_are_free_and_near_ones_are_bound():
     rng = np.random.default_rng(8)
     g1 = two_cliques_graph(rng)
-    p1 = ogahc(g1, "random_walk")
+    p1 = ogahc(g1, "random_walk", min_cluster_size=20)
     # add a clique of 25 new nodes densely tied to both old cliques
     m = 25
     counts = clique_counts((m, m, m))
@@ -327,12 +327,12 @@ def test_far_new_nodes_are_free_and_near_ones_are_bound():
         for w in rng.choice(2 * m, 10, replace=False):
             counts[v, w] = counts[w, v] = 1.0
     far = np.concatenate([g1.nodes, rng.normal(5.0, 0.02, (m, 2))])  # far from every previous node
-    p_far = ogahc(graph_from_counts(counts, far), "random_walk", previous=p1, zeta=0.3)
+    p_far = ogahc(graph_from_counts(counts, far), "random_walk", previous=p1, zeta=0.3, min_cluster_size=20)
     assert np.all(p_far.prelabels[new] == -1)
     merged_with_old = set(p_far.labels[new].tolist()) & set(p1.cluster_ids.tolist())
     assert merged_with_old  # free nodes join an old cluster
     near = np.concatenate([g1.nodes, g1.nodes[:m] + 0.01])  # right next to the first clique's nodes
-    p_near = ogahc(graph_from_counts(counts, near), "random_walk", previous=p1, zeta=0.3)
+    p_near = ogahc(graph_from_counts(counts, near), "random_walk", previous=p1, zeta=0.3, min_cluster_size=20)
     np.testing.assert_array_equal(p_near.prelabels[new], p1.labels[:m])
     assert p_near.n_clusters == 2
     np.testing.assert_array_equal(p_near.labels[new], p1.labels[:m])
@@ -414,7 +414,7 @@ def test_skill_rule_min_count_and_ratio_against_reference():
     for x, y in zip(range(40, 43), range(60, 63), strict=True):  # clusters 1-2: 3, one direction only
         counts[x, y] = 1.0
     g = graph_from_counts(counts, rng.random((75, 2)))
-    p = ogahc(g, "random_walk")
+    p = ogahc(g, "random_walk", min_cluster_size=20)
     assert len(p.established) == 3
     n = counts.shape[0]
     pooled = {}
@@ -447,15 +447,15 @@ def test_skill_evidence_accumulates_while_clusters_persist():
     g = graph_from_counts(
         counts, np.concatenate([rng.normal(0.2, 0.02, (25, 2)), rng.normal(0.8, 0.02, (25, 2))])
     )
-    p1 = ogahc(g, "random_walk", min_skill_count=10)
+    p1 = ogahc(g, "random_walk", min_skill_count=10, min_cluster_size=20)
     (key,) = p1.evidence
     assert p1.evidence[key] == 6.0 and p1.skills == ()
-    p2 = ogahc(g, "random_walk", previous=p1, min_skill_count=10)
+    p2 = ogahc(g, "random_walk", previous=p1, min_skill_count=10, min_cluster_size=20)
     assert p2.inherited_evidence == p1.evidence and p2.evidence[key] == 12.0
     assert skills(p2, g) == [key, key[::-1]] and skills(p2, g, history=False) == []
     # the bridge is forgotten (IFIGE's exemplar FIFO): the evidence and the skills stay with their clusters
     g3 = graph_from_counts(clique_counts((25, 25), per_edge=3.0), g.nodes)
-    p3 = ogahc(g3, "random_walk", previous=p2, min_skill_count=10)
+    p3 = ogahc(g3, "random_walk", previous=p2, min_skill_count=10, min_cluster_size=20)
     assert list(p3.skills) == [key, key[::-1]] and p3.evidence[key] == 12.0
     # a cluster that is no longer established takes its evidence and skills with it
     p4 = ogahc(g3, "random_walk", previous=p3, min_cluster_size=30)

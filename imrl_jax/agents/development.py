@@ -71,7 +71,7 @@ class OGAHCConfig:
     linkage: str = "random_walk"  # §3.2.2: random-walk crossing probability for the multi-valley
     psi: float | None = None  # §4.1.2: ψ = −0.075; None = the linkage's default in imrl_jax.graph.ogahc
     period: int = 5_000  # §4.1.2: skill discovery every 5 000 steps
-    min_cluster_size: int = 20  # ALGORITHMS.md §3 [D]: only established clusters make skills and constraints
+    min_cluster_size: int = 40  # [D] ALGORITHMS.md §3 says 20; 40 is more robust (docs/ogahc.md study)
 
 
 @dataclasses.dataclass(frozen=True)

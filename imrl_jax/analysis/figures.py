@@ -101,3 +101,35 @@ def success_summary(res, bin_steps: int = 5_000) -> dict[str, float]:
     near = (x > 90_000) & (x <= 110_000)
     at_1e5 = float(np.nanmean(m[near])) if np.any(near & np.isfinite(m)) else float("nan")
     return {"initial": first, "at_1e5": at_1e5, "final": float(m[finite[-1]]) if finite.size else float("nan")}
+
+
+def plot_agent_graphs(res, path, seed_index: int = 0) -> None:
+    """The agent's transition graphs kept at `res.graphs` steps (paper Fig. 4), one column per step: Isomap
+    embedding coloured by valley (top) and by OGAHC cluster (bottom), for one seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from imrl_jax.analysis.plots import plot_transition_graph
+    from imrl_jax.graph.transition_graph import TransitionGraph
+
+    steps = sorted(res.graphs)
+    if not steps:
+        return
+    fig, axes = plt.subplots(2, len(steps), figsize=(4 * len(steps), 8), squeeze=False)
+    for j, step in enumerate(steps):
+        rec = res.graphs[step][seed_index]
+        n = rec["nodes"].shape[0]
+        reps = rec["edge_counts"].astype(int)
+        graph = TransitionGraph.from_edges(
+            rec["nodes"].astype(np.float64), np.repeat(rec["edges"][0], reps), np.repeat(rec["edges"][1], reps),
+            np.zeros(int(reps.sum()), int), 1,
+        )
+        _, pos = plot_transition_graph(graph, rec["valley"], ax=axes[0, j], label_name="valley")
+        axes[0, j].set_title(f"{step} steps: {n} nodes, coloured by valley")
+        plot_transition_graph(graph, rec["labels"], ax=axes[1, j], positions=pos, label_name="cluster")
+        axes[1, j].set_title(f"coloured by OGAHC cluster ({len(set(rec['labels'].tolist()))})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

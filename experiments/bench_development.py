@@ -1,0 +1,48 @@
+"""Benchmark the developmental period: agent steps/s of the jitted chunks (aggregated over seeds), the host-side
+graph work (IFIGE per chunk, OGAHC per discovery) and the compile time, for each motivation.
+
+    python experiments/bench_development.py                         # 10 seeds x 30 000 steps, both motivations
+    python experiments/bench_development.py --seeds 10 100 --steps 20000 --motivations novelty
+
+Prints one line per (motivation, seeds): steps/s of the chunks (first chunk excluded: it compiles), IFIGE and
+OGAHC seconds and transitions/s, and the whole wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+
+import jax
+
+from imrl_jax.agents.development import DevelopmentConfig, run_development
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[10], help="numbers of seeds to time")
+    ap.add_argument("--steps", type=int, default=30_000, help="developmental steps per run (multiple of 5 000)")
+    ap.add_argument("--motivations", nargs="+", default=["novelty", "prediction_error"],
+                    choices=["novelty", "prediction_error"])
+    args = ap.parse_args(argv)
+    print(f"jax {jax.__version__}, devices {jax.devices()}, cpu count {os.cpu_count()}")
+    header = (f"{'motivation':>17} {'seeds':>5} {'chunk steps/s':>13} {'compile s':>9} {'IFIGE s':>8} "
+              f"{'IFIGE tr/s':>10} {'OGAHC s':>8} {'total s':>8} {'nodes':>6} {'skills':>6}")
+    print(header)
+    for m in args.motivations:
+        for n in args.seeds:
+            cfg = DevelopmentConfig(total_steps=args.steps, motivation=m)
+            cfg = dataclasses.replace(cfg, snapshot_steps=(), graph_steps=())
+            res = run_development(cfg, range(n), progress=False)
+            t = res.timings
+            timed_steps = n * (args.steps - cfg.chunk_steps)  # the first chunk compiles
+            rate = timed_steps / t["chunks_s"] if t["chunks_s"] > 0 else float("nan")
+            print(f"{m:>17} {n:>5} {rate:>13,.0f} {t['compile_s']:>9.1f} {t['ifige_s']:>8.1f} "
+                  f"{n * args.steps / t['ifige_s']:>10,.0f} {t['ogahc_s']:>8.1f} {t['total_s']:>8.1f} "
+                  f"{res.metrics['n_nodes'][:, -1].mean():>6.0f} {res.metrics['n_skills'][:, -1].mean():>6.1f}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
