@@ -22,7 +22,6 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from imrl_jax.agents.development import DevelopmentConfig, run_development  # noqa: E402
 from imrl_jax.analysis import figures  # noqa: E402

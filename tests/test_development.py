@@ -166,3 +166,23 @@ def test_sweep_file_errors(tmp_path):
     bad.write_text('experiment = "development"\n[grid]\nmotivation = "novelty"\n')
     with pytest.raises(ValueError, match="non-empty list"):
         read_sweep(bad)
+
+
+def test_option_labels_absorb_fragments_into_nearest_established_cluster():
+    from types import SimpleNamespace
+
+    from imrl_jax.agents.development import option_labels
+
+    rng = np.random.default_rng(0)
+    nodes = rng.random((40, 4))
+    labels = rng.choice([3, 7, 9], size=40)  # 3 and 7 established, 9 a fragment
+    p = SimpleNamespace(labels=labels, established=np.array([3, 7]))
+    out = option_labels(p, nodes, absorb=True)
+    est = np.isin(labels, [3, 7])
+    np.testing.assert_array_equal(out[est], labels[est])  # established nodes keep their identity
+    for i in np.flatnonzero(~est):  # plain reference: the identity of the nearest established node
+        d = [np.sum((nodes[i] - nodes[j]) ** 2) if est[j] else np.inf for j in range(40)]
+        assert out[i] == labels[int(np.argmin(d))]
+    np.testing.assert_array_equal(option_labels(p, nodes, absorb=False), labels)
+    none = SimpleNamespace(labels=labels, established=np.array([], np.int64))
+    np.testing.assert_array_equal(option_labels(none, nodes), labels)  # nothing to absorb into

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from scipy.spatial import cKDTree
 
 from imrl_jax.analysis import results as results_io
 from imrl_jax.config import from_dict, to_dict
@@ -72,6 +73,7 @@ class OGAHCConfig:
     psi: float | None = None  # §4.1.2: ψ = −0.075; None = the linkage's default in imrl_jax.graph.ogahc
     period: int = 5_000  # §4.1.2: skill discovery every 5 000 steps
     min_cluster_size: int = 40  # [D] ALGORITHMS.md §3 says 20; 40 is more robust (docs/ogahc.md study)
+    absorb_fragments: bool = True  # [D] skills see fragment nodes as part of the nearest established cluster
 
 
 @dataclasses.dataclass(frozen=True)
@@ -364,6 +366,23 @@ def seed_sharding(n_seeds: int):
     return lambda tree: jax.device_put(tree, sharding)
 
 
+def option_labels(partition: Partition, nodes: np.ndarray, absorb: bool = True) -> np.ndarray:
+    """Cluster identity of each node (n,) as the options see it (initiation, termination, outcome).
+
+    [D] With `absorb`, nodes of clusters that are not established (transient fragments, docs/ogahc.md) take the
+    identity of their nearest node in an established cluster: otherwise a skill "fails" by stepping onto a fragment
+    inside its own or its target valley, and no skill is available on a fragment. Without established clusters
+    the labels are returned unchanged (there are no skills then)."""
+    labels = np.asarray(partition.labels)
+    est = np.isin(labels, partition.established)
+    if not absorb or est.all() or not est.any():
+        return labels
+    _, j = cKDTree(np.asarray(nodes, np.float64)[est]).query(np.asarray(nodes, np.float64)[~est])
+    out = labels.copy()
+    out[~est] = labels[est][j]
+    return out
+
+
 def discover(
     graph, previous: Partition | None, config: DevelopmentConfig
 ) -> tuple[Partition, list[tuple[int, int]]]:
@@ -447,8 +466,9 @@ def run_development(
                     new_tables.append(jax.tree.map(lambda x, i=i: x[i], tables))
                     continue
                 partitions[i], skill_lists[i] = discover(graph, partitions[i], c)
+                labels = option_labels(partitions[i], graph.nodes, c.ogahc.absorb_fragments)
                 table, new_slots = options.build(
-                    graph.nodes, partitions[i].labels, skill_lists[i], slots[i], c.capacity_nodes,
+                    graph.nodes, labels, skill_lists[i], slots[i], c.capacity_nodes,
                     c.capacity_options,
                 )
                 fresh[i, options.fresh_slots(slots[i], new_slots)] = True

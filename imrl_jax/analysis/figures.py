@@ -43,6 +43,13 @@ def binned_explore_share(res, bin_steps: int = 5_000) -> tuple[np.ndarray, np.nd
     return np.arange(1, nb + 1) * bin_steps, share
 
 
+def _k_ticks(ax) -> None:
+    """Step axis in thousands ("50k"), so that long runs' tick labels do not run together."""
+    from matplotlib.ticker import FuncFormatter
+
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
+
+
 def plot_success(results: Mapping[str, object], path, bin_steps: int = 5_000) -> None:
     """Fig. 5: mean ± SEM success ratio of the discovered skills over the developmental period."""
     import matplotlib
@@ -57,6 +64,7 @@ def plot_success(results: Mapping[str, object], path, bin_steps: int = 5_000) ->
         ax.plot(x, m, label=MOTIVATION_LABELS.get(name, name))
         ax.fill_between(x, m - e, m + e, alpha=0.25)
     ax.set_xlabel("developmental steps")
+    _k_ticks(ax)
     ax.set_ylabel("skill success ratio")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
@@ -83,6 +91,7 @@ def plot_explore(results: Mapping[str, object], path, bin_steps: int = 5_000) ->
         ax.plot(x, 1 - m, label="Skill learning")
         ax.set_ylim(0, 1)
         ax.set_xlabel("developmental steps")
+        _k_ticks(ax)
         ax.set_ylabel("share of option choices")
         ax.set_title(MOTIVATION_LABELS.get(name, name))
         ax.grid(alpha=0.3)
