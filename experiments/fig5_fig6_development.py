@@ -48,7 +48,8 @@ def main(argv=None):
         s = figures.success_summary(res)
         n_skills = res.metrics["n_skills"][:, -1]
         summary[m] = {**s, "final_skills_per_seed": n_skills.tolist(), "timings": res.timings}
-        print(f"  {m:17s} initial                  {figures.PAPER_INITIAL_SUCCESS:5.2f}    {s['initial']:5.2f}")
+        print(f"  {m:17s} initial                  {figures.PAPER_INITIAL_SUCCESS:5.2f}    {s['initial']:5.2f}"
+              f"  (first 5k bin with >= 20 skill endings: {s['initial_step'] // 1000}k)")
         print(f"  {m:17s} around 1e5 steps         {figures.PAPER_SUCCESS_AT_1E5[m]:5.2f}    {s['at_1e5']:5.2f}")
         print(f"  {m:17s} skills at the end        {8:5d}    {' '.join(str(int(k)) for k in n_skills)}")
     print("\nFigure 6 (share of choices that explore, mean over seeds)")

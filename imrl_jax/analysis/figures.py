@@ -101,15 +101,22 @@ def plot_explore(results: Mapping[str, object], path, bin_steps: int = 5_000) ->
     plt.close(fig)
 
 
-def success_summary(res, bin_steps: int = 5_000) -> dict[str, float]:
-    """Key numbers of Fig. 5 for one motivation: first success ratio with data, ratio around 10⁵ steps, final."""
+def success_summary(res, bin_steps: int = 5_000, min_endings: int = 20) -> dict[str, float]:
+    """Key numbers of Fig. 5 for one motivation: the seed-mean success ratio in the first bin where the seeds
+    together ended at least `min_endings` skill executions (a bin with one lucky ending would say 1.0), the mean
+    over the bins around 10⁵ steps (90k-110k], and the last bin."""
     x, r = binned_success_ratio(res, bin_steps)
     m = np.nanmean(r, axis=0) if np.any(np.isfinite(r)) else np.full(r.shape[1], np.nan)
+    k = bin_steps // int(res.config.window)
+    ends = res.metrics["n_successes"] + res.metrics["n_failures"]
+    pooled = ends[:, : len(x) * k].reshape(ends.shape[0], len(x), k).sum(axis=(0, 2))
+    enough = np.flatnonzero((pooled >= min_endings) & np.isfinite(m))
     finite = np.flatnonzero(np.isfinite(m))
-    first = float(m[finite[0]]) if finite.size else float("nan")
+    first = float(m[enough[0]]) if enough.size else float("nan")
     near = (x > 90_000) & (x <= 110_000)
     at_1e5 = float(np.nanmean(m[near])) if np.any(near & np.isfinite(m)) else float("nan")
-    return {"initial": first, "at_1e5": at_1e5, "final": float(m[finite[-1]]) if finite.size else float("nan")}
+    return {"initial": first, "initial_step": int(x[enough[0]]) if enough.size else -1, "at_1e5": at_1e5,
+            "final": float(m[finite[-1]]) if finite.size else float("nan")}
 
 
 def plot_agent_graphs(res, path, seed_index: int = 0) -> None:
