@@ -186,3 +186,26 @@ def test_option_labels_absorb_fragments_into_nearest_established_cluster():
     np.testing.assert_array_equal(option_labels(p, nodes, absorb=False), labels)
     none = SimpleNamespace(labels=labels, established=np.array([], np.int64))
     np.testing.assert_array_equal(option_labels(none, nodes), labels)  # nothing to absorb into
+
+
+def test_interrupted_run_resumes_from_its_checkpoint_and_equals_uninterrupted(novelty_run, tmp_path):
+    out = tmp_path / "run"
+
+    def die_at_3000(info):
+        if info["step"] == 3_000:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_development(TINY, seeds=[0, 1], out=out, progress=False, callback=die_at_3000, checkpoint_every=1_000)
+    assert (out / "checkpoint.pkl").exists() and not (out / "metrics.npz").exists()
+    other = dataclasses.replace(TINY, motivation="prediction_error")
+    with pytest.raises(ValueError, match="another run"):
+        run_development(other, seeds=[0, 1], out=out, progress=False)
+
+    seen = []
+    res = run_development(TINY, seeds=[0, 1], out=out, progress=False, callback=lambda i: seen.append(i["step"]))
+    assert seen == [4_000]  # only the chunk after the checkpoint ran again
+    assert not (out / "checkpoint.pkl").exists()
+    for k in novelty_run.metrics:
+        np.testing.assert_array_equal(res.metrics[k], novelty_run.metrics[k], err_msg=k)
+    assert res.final_skills == novelty_run.final_skills

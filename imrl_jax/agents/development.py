@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pickle
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -401,10 +402,15 @@ def run_development(
     out: str | Path | None = None,
     progress: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    checkpoint_every: int | None = 25_000,
 ) -> Results:
     """Run the developmental period for every seed (vmapped) and return its metrics.
 
     out: a folder for config.json, metrics.npz and the snapshots (snapshot_<step>.npz) — written atomically.
+    checkpoint_every: with `out`, the whole run state is written to out/checkpoint.pkl every this many steps
+    (rounded to chunks; None or 0: never). A run started again on the same folder with the same config and seeds
+    continues from the checkpoint and gives the same results as an uninterrupted run; the checkpoint is deleted
+    when the run finishes. It is a pickle: only resume from folders you wrote yourself.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -438,12 +444,24 @@ def run_development(
     timings = {"compile_s": 0.0, "chunks_s": 0.0, "ifige_s": 0.0, "ogahc_s": 0.0}
 
     workers = max(1, min(n, os.cpu_count() or 1))
-    for chunk in range(n_chunks):
+    start_chunk = 0
+    ckpt_path = folder / CHECKPOINT_FILE if folder is not None else None
+    if ckpt_path is not None and ckpt_path.exists():
+        ck = _load_checkpoint(ckpt_path, c, seeds)
+        start_chunk = ck["steps_done"] // c.chunk_steps
+        carry = shard(jax.tree.map(jnp.asarray, ck["carry"]))
+        tables = shard(jax.tree.map(jnp.asarray, ck["tables"]))
+        graphs = [IFIGE.from_arrays(d) for d in ck["graphs"]]
+        partitions, slots, skill_lists = ck["partitions"], ck["slots"], ck["skill_lists"]
+        win_sums, chunk_vals, graphs_kept, timings = ck["win_sums"], ck["chunk_vals"], ck["graphs_kept"], ck["timings"]
+        if progress:
+            print(f"[development {c.motivation}] resuming {folder} at step {ck['steps_done']}", flush=True)
+    for chunk in range(start_chunk, n_chunks):
         tc = time.perf_counter()
         carry, (s, a, s2), sums = agent.run_chunk(carry, tables)
         jax.block_until_ready(sums)
         dt = time.perf_counter() - tc
-        timings["compile_s" if chunk == 0 else "chunks_s"] += dt
+        timings["compile_s" if chunk == start_chunk else "chunks_s"] += dt
         steps_done = (chunk + 1) * c.chunk_steps
         for k, v in jax.device_get(sums).items():
             win_sums.setdefault(k, []).append(np.asarray(v))
@@ -500,6 +518,15 @@ def run_development(
                 f"  success {sr:4.2f}  ({time.perf_counter() - t0:6.1f} s)",
                 flush=True,
             )
+        if (ckpt_path is not None and checkpoint_every and steps_done < c.total_steps
+                and steps_done % (-(-checkpoint_every // c.chunk_steps) * c.chunk_steps) == 0):
+            _save_checkpoint(ckpt_path, {
+                "config": c.to_dict(), "seeds": seeds, "steps_done": steps_done,
+                "carry": jax.device_get(carry), "tables": jax.device_get(tables),
+                "graphs": [g.to_arrays() for g in graphs], "partitions": partitions, "slots": slots,
+                "skill_lists": skill_lists, "win_sums": win_sums, "chunk_vals": chunk_vals,
+                "graphs_kept": graphs_kept, "timings": timings,
+            })
         if callback is not None:
             callback({"step": steps_done, "carry": carry, "graphs": graphs, "partitions": partitions})
 
@@ -513,7 +540,32 @@ def run_development(
     )
     if folder is not None:
         save_results(res, folder)
+        if ckpt_path is not None and ckpt_path.exists():
+            ckpt_path.unlink()
     return res
+
+
+CHECKPOINT_FILE = "checkpoint.pkl"
+
+
+def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Write the run state atomically (a half-written checkpoint never replaces a good one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
+    with open(path, "rb") as f:
+        ck = pickle.load(f)
+    if ck["config"] != config.to_dict() or list(ck["seeds"]) != list(seeds):
+        raise ValueError(
+            f"{path} belongs to another run (its config or seeds differ from this one); delete it or use another "
+            "output folder"
+        )
+    return ck
 
 
 def _metrics(win_sums, chunk_vals, window: int):
