@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
@@ -41,6 +42,13 @@ def binned_explore_share(res, bin_steps: int = 5_000) -> tuple[np.ndarray, np.nd
     with np.errstate(invalid="ignore", divide="ignore"):
         share = np.where(t > 0, e / np.maximum(t, 1), np.nan)
     return np.arange(1, nb + 1) * bin_steps, share
+
+
+def _nanmean0(x: np.ndarray) -> np.ndarray:
+    """Mean over seeds (axis 0) ignoring NaN; NaN, without a warning, where no seed has a value."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(x, axis=0)
 
 
 def _k_ticks(ax) -> None:
@@ -86,7 +94,7 @@ def plot_explore(results: Mapping[str, object], path, bin_steps: int = 5_000) ->
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
     for ax, (name, res) in zip(axes[0], results.items(), strict=True):
         x, share = binned_explore_share(res, bin_steps)
-        m = np.nanmean(share, axis=0)
+        m = _nanmean0(share)
         ax.plot(x, m, label="Exploration")
         ax.plot(x, 1 - m, label="Skill learning")
         ax.set_ylim(0, 1)
@@ -106,7 +114,7 @@ def success_summary(res, bin_steps: int = 5_000, min_endings: int = 20) -> dict[
     together ended at least `min_endings` skill executions (a bin with one lucky ending would say 1.0), the mean
     over the bins around 10⁵ steps (90k-110k], and the last bin."""
     x, r = binned_success_ratio(res, bin_steps)
-    m = np.nanmean(r, axis=0) if np.any(np.isfinite(r)) else np.full(r.shape[1], np.nan)
+    m = _nanmean0(r)
     k = bin_steps // int(res.config.window)
     ends = res.metrics["n_successes"] + res.metrics["n_failures"]
     pooled = ends[:, : len(x) * k].reshape(ends.shape[0], len(x), k).sum(axis=(0, 2))

@@ -8,6 +8,7 @@ import os
 import platform
 import subprocess
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -83,10 +84,12 @@ def is_finished(folder: str | os.PathLike) -> bool:
 
 
 def mean_sem(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard error of the mean over `axis` (SEM = std with ddof=1 / sqrt(n); 0 for n = 1)."""
+    """Mean and standard error of the mean over `axis`, ignoring NaN (SEM = std with ddof=1 / sqrt(n), n the
+    finite entries; 0 where n = 1, NaN where n = 0)."""
     x = np.asarray(x, dtype=np.float64)
-    n = x.shape[axis]
-    mean = np.nanmean(x, axis=axis)
-    if n < 2:
-        return mean, np.zeros_like(mean)
-    return mean, np.nanstd(x, axis=axis, ddof=1) / np.sqrt(n)
+    n = np.sum(np.isfinite(x), axis=axis)
+    with warnings.catch_warnings():  # all-NaN slices give NaN on purpose
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(x, axis=axis)
+        sem = np.nanstd(x, axis=axis, ddof=1) / np.sqrt(np.maximum(n, 1))
+    return mean, np.where(n == 1, 0.0, sem)
