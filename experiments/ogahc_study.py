@@ -18,12 +18,11 @@ import os
 import time
 from collections import Counter
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from imrl_jax.envs.multivalley import MultiValley
-from imrl_jax.envs.scaling import scale, unscale
+from imrl_jax.envs.random_walk import random_walk
+from imrl_jax.envs.scaling import unscale
 from imrl_jax.graph.ifige import IFIGE
 from imrl_jax.graph.ogahc import cluster_counts, ogahc, skills
 from imrl_jax.graph.transition_graph import TransitionGraph
@@ -41,32 +40,6 @@ SKILL_RULES = (("default", None, None, True), ("paper", 1, 0.0, False), ("count1
 ADJACENT = {(0, 1), (1, 0), (0, 2), (2, 0), (1, 3), (3, 1), (2, 3), (3, 2)}
 
 
-def explore(seeds: list[int], n_steps: int):
-    """Uniform random actions from rest at valley 0's centre, all seeds at once in one jitted scan.
-
-    Returns scaled states (S, T + 1, 4) and actions (S, T).
-    """
-    env = MultiValley()
-    params = env.default_params
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    actions = jax.vmap(lambda k: jax.random.randint(k, (n_steps,), 0, env.n_actions))(keys)
-    pos0 = jnp.broadcast_to(env.valley_centre(0).astype(jnp.float32), (len(seeds), 2))
-    vel0 = jnp.zeros((len(seeds), 2), jnp.float32)
-
-    @jax.jit
-    def run(pos, vel, acts):
-        def body(carry, a):
-            p, v = carry
-            p, v, _ = env.physics(p, v, a, params)  # batched over seeds
-            return (p, v), jnp.concatenate([p, v], axis=-1)
-
-        _, obs = jax.lax.scan(body, (pos, vel), acts.T)
-        obs = jnp.concatenate([jnp.concatenate([pos, vel], axis=-1)[None], obs])
-        return jnp.swapaxes(scale(obs, env.bounds), 0, 1)
-
-    return np.asarray(run(pos0, vel0, actions)), np.asarray(actions)
-
-
 def node_valleys(nodes: np.ndarray) -> np.ndarray:
     env = MultiValley()
     return np.asarray(env.valley_index(unscale(nodes, env.bounds)[:, :2]))
@@ -78,7 +51,7 @@ def collect(seed: int, n_steps: int, cache: str) -> list[str]:
     paths = [os.path.join(cache, f"seed{seed}_step{t}.npz") for t in range(PERIOD, n_steps + 1, PERIOD)]
     if all(os.path.exists(p) for p in paths):
         return paths
-    states, actions = explore([seed], n_steps)
+    states, actions = random_walk([seed], n_steps)
     s, a = states[0], actions[0]
     graph = IFIGE(4, start_state=s[0])
     for t, path in zip(range(PERIOD, n_steps + 1, PERIOD), paths, strict=True):
@@ -172,10 +145,12 @@ def main():
         snaps[seed] = collect(seed, args.steps, args.cache)
         print(f"seed {seed}: graphs collected in {time.time() - t0:.0f} s", flush=True)
 
+    picked = [c for c in CONFIGS if not args.only or args.only in f"{c[0]} {c[3]} {c[4]}"]
+    if not picked:
+        raise SystemExit(f"--only {args.only!r} matches no setting; settings read like "
+                         f"{CONFIGS[0][0]!r} {CONFIGS[0][3]} {CONFIGS[0][4]}")
     rows = []
-    for name, reading, z, psi, mcs in CONFIGS:
-        if args.only and args.only not in f"{name} {psi} {mcs}":
-            continue
+    for name, reading, z, psi, mcs in picked:
         for mode in ("incremental", "one call"):
             per_len = {t: [] for t in lengths}
             first_ok = []  # per seed: first step from which every later call is right (incremental)

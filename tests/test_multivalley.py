@@ -451,3 +451,22 @@ def test_physics_structure_of_arrays_layout_matches(env):
     np.testing.assert_allclose(np.asarray(p0).T, np.asarray(p1), atol=1e-7)  # jit may fuse differently
     np.testing.assert_allclose(np.asarray(v0).T, np.asarray(v1), atol=1e-7)
     np.testing.assert_array_equal(np.asarray(ok0), np.asarray(ok1))
+
+
+def test_random_walk_matches_single_env_steps():
+    from imrl_jax.envs.random_walk import random_walk
+    from imrl_jax.envs.scaling import scale
+
+    states, actions = random_walk([3, 5], 50)
+    assert states.shape == (2, 51, 4) and actions.shape == (2, 50)
+    env = MultiValley()
+    params = env.default_params
+    pos, vel = env.valley_centre(0).astype(np.float32), np.zeros(2, np.float32)
+    np.testing.assert_allclose(states[1, 0], np.asarray(scale(np.concatenate([pos, vel]), env.bounds)))
+    p, v = pos[None], vel[None]
+    for t in range(50):  # plain per-step reference for lane 1
+        p, v, _ = env.physics(p, v, actions[1, t : t + 1], params)
+        np.testing.assert_allclose(states[1, t + 1], np.asarray(scale(np.concatenate([p[0], v[0]]), env.bounds)),
+                                   rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="n_steps"):
+        random_walk([0], 0)

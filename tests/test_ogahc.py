@@ -470,30 +470,13 @@ STUDY_STEPS = 150_000  # the study's run length; its action sequence is drawn fo
 
 
 def random_exploration(seed: int, n_steps: int):
-    """Uniform random actions from rest at valley 0's centre; scaled states (T + 1, 4) and actions (T,)."""
-    import jax
-    import jax.numpy as jnp
-
+    """The study's walk of seed `seed` (drawn for STUDY_STEPS, so prefixes match it): scaled states (T + 1, 4),
+    actions (T,) and the env."""
     from imrl_jax.envs.multivalley import MultiValley
-    from imrl_jax.envs.scaling import scale
+    from imrl_jax.envs.random_walk import random_walk
 
-    env = MultiValley()
-    params = env.default_params
-    actions = jax.random.randint(jax.random.PRNGKey(seed), (max(n_steps, STUDY_STEPS),), 0, env.n_actions)[
-        :n_steps
-    ]
-    start = (env.valley_centre(0).astype(jnp.float32)[None], jnp.zeros((1, 2), jnp.float32))
-
-    @jax.jit
-    def run(acts):
-        def body(carry, a):
-            p, v, _ = env.physics(*carry, a[None], params)  # batched (1, 2) arrays
-            return (p, v), jnp.concatenate([p, v], axis=-1)[0]
-
-        _, obs = jax.lax.scan(body, start, acts)
-        return scale(jnp.concatenate([jnp.concatenate(start, axis=-1), obs]), env.bounds)
-
-    return np.asarray(run(actions)), np.asarray(actions), env
+    states, actions = random_walk([seed], max(n_steps, STUDY_STEPS))
+    return states[0, : n_steps + 1], actions[0, :n_steps], MultiValley()
 
 
 def test_multivalley_acceptance_four_valleys_eight_skills():
