@@ -9,7 +9,7 @@ Per-step cost, inside `lax.scan` under `jit(vmap)` over seeds, of
   - a CMAC step of an option: q_values(s), q_values(s'), update (option tables 32 × 10 × (7,7,5,5) × 4 actions),
 and the device memory per seed of the multi-valley agent's arrays (built with the real constructors).
 The memories are filled with random states (the cost does not depend on the values); the option of each step is
-drawn at random among the 32 slots.
+drawn at random among the 32 slots, beforehand, with the states and keys (only the component itself is timed).
 """
 
 from __future__ import annotations
@@ -57,26 +57,33 @@ def shard(tree):
 
 
 def timed(name, step_fn, carry, n_seeds, steps):
-    """Run `steps` scan steps of step_fn(carry, key) vmapped over seeds; print queries/s aggregated."""
+    """Run `steps` scan steps of step_fn(carry, (option, state, key)) -> (carry, r) vmapped over seeds; print
+    queries/s aggregated. The options, states and keys are drawn beforehand (in the agent they come from the
+    rest of the step), so the figure is the cost of the component alone; r is a scan output so that XLA keeps
+    the reward computation without the benchmark writing into the state."""
+    rng = np.random.default_rng(0)
+    xs = (jnp.asarray(rng.integers(0, N_OPTIONS, (steps, n_seeds)), jnp.int32),
+          jnp.asarray(rng.random((steps, n_seeds, DIM)), jnp.float32),
+          jax.random.split(jax.random.key(1), (steps, n_seeds)))
 
-    def run(carry, key):
-        def body(c, k):
-            keys = jax.random.split(k, n_seeds)
+    def run(carry, xs):
+        def body(c, x):
             if ARGS.cpu_devices > 1:
-                keys = jax.lax.with_sharding_constraint(keys, seed_sharding())
-            return jax.vmap(step_fn)(c, keys), None
+                x = jax.lax.with_sharding_constraint(x, seed_sharding())
+            c, r = jax.vmap(step_fn)(c, x)
+            return c, jnp.sum(r)
 
-        return jax.lax.scan(body, carry, jax.random.split(key, steps))[0]
+        carry, rs = jax.lax.scan(body, carry, xs)
+        return carry, rs.sum()
 
     run = jax.jit(run, donate_argnums=0)
-    key = jax.random.key(1)
-    carry = run(carry, key)  # compile + warm up
+    carry, _ = run(carry, xs)  # compile + warm up
     jax.block_until_ready(carry)
     best = np.inf
-    for r in range(ARGS.repeats):
+    for _ in range(ARGS.repeats):
         t0 = time.perf_counter()
-        carry = run(carry, jax.random.fold_in(key, r))
-        jax.block_until_ready(carry)
+        carry, r = run(carry, xs)
+        jax.block_until_ready((carry, r))
         best = min(best, time.perf_counter() - t0)
     rate = steps * n_seeds / best
     print(f"{name:<58s} {rate:>12,.0f} queries/s  ({best / steps * 1e6:8.1f} us per batched step)")
@@ -111,32 +118,27 @@ def full_pe(n_seeds, fill):
 
 
 def novelty_step(exact, separate=False):
-    def step(mem, key):
-        ko, ks, ki = jax.random.split(key, 3)
-        o = jax.random.randint(ko, (), 0, N_OPTIONS)
-        s = jax.random.uniform(ks, (DIM,))
+    def step(mem, x):
+        o, s, key = x
         if separate:
             r = novelty.reward(mem, o, s)
-            mem = novelty.insert(mem, o, s, ki, exact=exact)
+            mem = novelty.insert(mem, o, s, key, exact=exact)
         else:
-            r, mem = novelty.observe(mem, o, s, ki, exact=exact)
-        # keep r alive: fold it into the memory so XLA cannot drop the reward computation
-        return mem.replace(nn_d2=mem.nn_d2.at[0, 0].add(r * 0.0))
+            r, mem = novelty.observe(mem, o, s, key, exact=exact)
+        return mem, r
 
     return step
 
 
-def pe_step(model, key, separate=False):
-    ko, ks = jax.random.split(key)
-    o = jax.random.randint(ko, (), 0, N_OPTIONS)
-    s = jax.random.uniform(ks, (DIM,))
+def pe_step(model, x, separate=False):
+    o, s, _ = x
     s2 = s + 0.01
     if separate:
         r = prediction_error.reward(model, o, s, s2)
         model = prediction_error.insert(model, o, s, s2, None)
     else:
         r, model = prediction_error.observe(model, o, s, s2)
-    return model.replace(deltas=model.deltas.at[0, 0, 0].add(r * 0.0))
+    return model, r
 
 
 def cmac_setup(n_seeds):
@@ -146,16 +148,14 @@ def cmac_setup(n_seeds):
     return params, weights
 
 
-def cmac_step(carry, key):
+def cmac_step(carry, x):
     params, weights = carry
-    ko, ks, ka = jax.random.split(key, 3)
-    o = jax.random.randint(ko, (), 0, N_OPTIONS)
-    s = jax.random.uniform(ks, (DIM,))
+    o, s, _ = x
     s2 = jnp.clip(s + 0.01, 0, 1)
     q = cmac.q_values(params, weights, s, o)
     a = jnp.argmax(q)
     y = -1.0 + 0.99 * jnp.max(cmac.q_values(params, weights, s2, o))
-    return params, cmac.update(params, weights, s, a, y, 1.0, o)
+    return (params, cmac.update(params, weights, s, a, y, 1.0, o)), y
 
 
 def nbytes(tree):
@@ -208,7 +208,7 @@ def main():
           shard(full_novelty(n_seeds, 1.0)), n_seeds, max(steps // 4, 10))
     timed("prediction-error observe (reward+insert), model full", pe_step, shard(full_pe(n_seeds, 1.0)),
           n_seeds, steps)
-    timed("prediction-error reward; insert (separate calls), model full", lambda m, k: pe_step(m, k, True),
+    timed("prediction-error reward; insert (separate calls), model full", lambda m, x: pe_step(m, x, True),
           shard(full_pe(n_seeds, 1.0)), n_seeds, max(steps // 4, 10))
     timed("prediction-error observe, model half full", pe_step, shard(full_pe(n_seeds, 0.5)), n_seeds,
           steps)

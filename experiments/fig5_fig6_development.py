@@ -18,6 +18,7 @@ import numpy as np
 from imrl_jax.agents.development import DevelopmentConfig, run_or_load
 from imrl_jax.analysis import figures
 from imrl_jax.analysis.results import write_json
+from imrl_jax.config import with_overrides
 
 MOTIVATIONS = ("novelty", "prediction_error")
 
@@ -29,11 +30,16 @@ def main(argv=None):
     ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
     ap.add_argument("--out", default="results/fig5_fig6")
     ap.add_argument("--runs", default="results/development", help="where the runs are cached")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a DevelopmentConfig value (dotted, repeatable), e.g. --set options.init_value=0")
     args = ap.parse_args(argv)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = DevelopmentConfig(total_steps=args.steps)
+    try:
+        base = with_overrides(DevelopmentConfig(total_steps=args.steps), args.set)
+    except (TypeError, ValueError) as e:
+        ap.error(str(e))
     results = {}
     for m in args.motivations:
         cfg = dataclasses.replace(base, motivation=m)

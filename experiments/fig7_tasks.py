@@ -23,6 +23,7 @@ from imrl_jax.agents.development import DevelopmentConfig, run_or_load
 from imrl_jax.agents.flat import FlatConfig, run_flat
 from imrl_jax.analysis import results as results_io
 from imrl_jax.analysis.results import mean_sem, write_json
+from imrl_jax.config import with_overrides
 from imrl_jax.envs.multivalley import EnvParams
 
 MOTIVATIONS = ("novelty", "prediction_error")
@@ -70,6 +71,10 @@ def main(argv=None):
                     help="vmap the seeds of one setting per call, or all skill settings in one call")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat agent")
     ap.add_argument("--out", default="results/fig7")
+    ap.add_argument("--dev-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a DevelopmentConfig value (dotted, repeatable), e.g. --dev-set options.init_value=0")
+    ap.add_argument("--task-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a TaskConfig value (dotted, repeatable), e.g. --task-set options.intra_option=true")
     ap.add_argument("--runs", default="results/development", help="where development runs are cached")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 seeds, 30 episodes, 10 000 dev steps")
     ap.add_argument("--bench", type=int, default=0, metavar="STEPS",
@@ -81,6 +86,11 @@ def main(argv=None):
         args.seeds, args.episodes, args.dev_steps, args.max_episode_steps = 2, 30, [10_000], 2_000
         args.smooth = 5
         args.out = args.out + "_quick"
+    try:  # refuse bad overrides before any work
+        with_overrides(DevelopmentConfig(), args.dev_set)
+        with_overrides(T.TaskConfig(), args.task_set)
+    except (TypeError, ValueError) as e:
+        ap.error(str(e))
     for d in args.dev_steps:
         if d < 5_000 or d % 5_000:
             raise SystemExit(f"--dev-steps must be multiples of 5 000 (the discovery period), got {d}")
@@ -101,6 +111,7 @@ def main(argv=None):
             cfg = DevelopmentConfig(motivation=m)
         else:
             cfg = DevelopmentConfig(motivation=m, total_steps=max(dev_steps), snapshot_steps=tuple(dev_steps))
+        cfg = with_overrides(cfg, args.dev_set)
         res = run_or_load(cfg, seeds, root=args.runs)
         for d in dev_steps:
             snapshots[(m, d)] = Path(res.folder) / f"snapshot_{d}.npz"
@@ -109,7 +120,7 @@ def main(argv=None):
     timings["development_s"] = time.perf_counter() - t0
 
     # Task phase over the skills.
-    tcfg = T.TaskConfig(n_episodes=args.episodes, env=env)
+    tcfg = with_overrides(T.TaskConfig(n_episodes=args.episodes, env=env), args.task_set)
     results: dict[str, T.TaskResults] = {}
     t0 = time.perf_counter()
     keys = [(m, d) for m in args.motivations for d in sorted(set(args.dev_steps))]

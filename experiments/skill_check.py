@@ -63,6 +63,7 @@ def main(argv=None):
             env, params, table, cmac.CMACParams(off, cfg.options.resolutions, cfg.options.n_tilings), w, o, pos,
             key, args.max_steps, args.epsilon),
         in_axes=(None, None, None, None, 0, 0)))
+    tally = []  # per skill: (between two valleys, success rate, share not out of the source valley)
     for seed in args.seeds:
         sk = T.stack_skills([T.skills_from_snapshot(snap, seed, cfg)])
         table = jax.tree.map(lambda x: x[0], sk.table)
@@ -83,6 +84,14 @@ def main(argv=None):
             print(f"  skill {o:2d} valley {valley_of[src]} -> {valley_of[dst]}: median {np.median(t):5.0f} steps, "
                   f"success {np.mean(out == options.SUCCESS):.2f}, failure {np.mean(out == options.FAILURE):.2f}, "
                   f"not out after {args.max_steps}: {np.mean(t >= args.max_steps):.2f}", flush=True)
+            tally.append((valley_of[src] != valley_of[dst], np.mean(out == options.SUCCESS),
+                          np.mean(t >= args.max_steps)))
+    if tally:
+        between, succ, stuck = (np.asarray(x) for x in zip(*tally, strict=True))
+        print(f"summary: {len(tally)} skills ({between.sum()} between two valleys); success >= 0.75: "
+              f"{np.sum(succ >= 0.75)} ({np.sum((succ >= 0.75) & between)} between valleys); not out in >= half "
+              f"of the trials: {np.sum(stuck >= 0.5)}; mean success {succ.mean():.2f} "
+              f"({succ[between].mean() if between.any() else float('nan'):.2f} between valleys)")
 
 
 if __name__ == "__main__":

@@ -77,3 +77,28 @@ def config_hash(config: Any, length: int = 10) -> str:
     """A short stable hash of a config's values (the name of its results folder)."""
     blob = json.dumps(to_dict(config), sort_keys=True, default=str).encode()
     return hashlib.sha1(blob).hexdigest()[:length]
+
+
+def with_overrides(config: T, pairs: list[str] | tuple[str, ...]) -> T:
+    """`config` with dotted KEY=VALUE overrides applied, e.g. ["options.init_value=0", "motivation=novelty"].
+    VALUE is read as JSON (numbers, true/false, lists, quoted strings) and otherwise taken as a plain string.
+    Unknown keys and values of the wrong type raise an error naming them (as `from_dict`)."""
+    data = to_dict(config)
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {pair!r} must look like KEY=VALUE (KEY dotted for nested configs)")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        d = data
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if not isinstance(d.get(p), dict):
+                raise ValueError(f"override {pair!r}: {p!r} is not a nested config of {type(config).__name__}")
+            d = d[p]
+        if parts[-1] not in d:
+            raise ValueError(f"override {pair!r}: unknown key {parts[-1]!r}; valid keys here: {sorted(d)}")
+        d[parts[-1]] = value
+    return from_dict(type(config), data)

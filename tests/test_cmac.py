@@ -113,3 +113,27 @@ def test_memory_per_coding_and_bad_input():
         cmac.make(jax.random.key(0), RES, 0)
     with pytest.raises(ValueError, match="n_actions"):
         cmac.init_weights(p, 0, 0.0)
+
+
+def test_q_values_all_and_update_all_match_single_coding_calls():
+    """The all-codings forms equal a loop of single-coding calls; a coding with lr 0 is left untouched."""
+    n_codings, n_actions = 5, 4
+    params = cmac.make(jax.random.key(3), RES, T, n_codings=n_codings)
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=cmac.init_weights(params, n_actions, 0.0).shape).astype(np.float32))
+    s = jnp.asarray(rng.random(4).astype(np.float32))
+    q_all = np.asarray(cmac.q_values_all(params, w, s))
+    for c in range(n_codings):
+        np.testing.assert_allclose(q_all[c], np.asarray(cmac.q_values(params, w, s, c)), rtol=1e-6, atol=1e-5)
+    targets = jnp.asarray(rng.normal(size=n_codings).astype(np.float32))
+    lrs = jnp.asarray([1.0, 0.0, 0.5, 0.0, 0.25], jnp.float32)
+    got = np.asarray(cmac.update_all(params, w, s, 2, targets, lrs))
+    want = w
+    for c in range(n_codings):
+        if float(lrs[c]) != 0.0:
+            want = cmac.update(params, want, s, 2, targets[c], lrs[c], c)
+    np.testing.assert_allclose(got, np.asarray(want), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(got[1], np.asarray(w)[1])
+    np.testing.assert_array_equal(got[3], np.asarray(w)[3])
+    # lr 1: Q(s, 2) of coding 0 becomes its target
+    assert abs(float(cmac.q_values(params, jnp.asarray(got), s, 0)[2]) - float(targets[0])) < 1e-4

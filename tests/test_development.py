@@ -13,17 +13,18 @@ from imrl_jax.agents.development import (
     load_snapshot,
     run_development,
 )
+from imrl_jax.config import with_overrides
 from imrl_jax.sweep import expand, read_sweep, run_sweep
 
 # Small budgets: discovery every 1 000 steps with small clusters, so that skills appear within a few thousand
 # steps; everything else keeps the paper's values.
 TINY = DevelopmentConfig(
-    total_steps=4_000,
+    total_steps=6_000,  # skills appear after 2 000-4 000 steps; the rest lets them be chosen
     chunk_steps=1_000,
     window=500,
     capacity_nodes=256,
     capacity_options=48,
-    snapshot_steps=(2_000, 4_000),
+    snapshot_steps=(2_000, 6_000),
     graph_steps=(2_000,),
     # A high merge threshold splits valley 0 into several small clusters: skills within a few thousand steps.
     ogahc=OGAHCConfig(period=1_000, min_cluster_size=5, psi=-0.2),
@@ -42,8 +43,10 @@ def test_metrics_shapes_and_ranges(novelty_run):
     n_chunk = TINY.total_steps // TINY.chunk_steps
     for name in ("success_ratio", "explore_share", "explore_time_share", "intrinsic_reward", "n_choices"):
         assert res.metrics[name].shape == (2, n_win), name
-    for name in ("n_skills", "n_nodes", "n_clusters"):
+    for name in ("n_skills", "n_nodes", "n_clusters", "n_installed"):
         assert res.metrics[name].shape == (2, n_chunk), name
+    # Every skill held at the end was installed in some chunk (slots keep a skill while its identity persists).
+    assert np.all(res.metrics["n_installed"].sum(axis=1) >= res.metrics["n_skills"][:, -1])
     assert np.array_equal(res.steps, np.arange(1, n_win + 1) * TINY.window)
     sr = res.metrics["success_ratio"]
     assert np.all((sr[np.isfinite(sr)] >= 0) & (sr[np.isfinite(sr)] <= 1))
@@ -80,7 +83,7 @@ def test_results_folder_roundtrip_and_snapshots(novelty_run):
         np.testing.assert_array_equal(loaded.metrics[k], v)
     meta = json.loads((res.folder / "config.json").read_text())
     assert "jax" in meta["run"] and "git" in meta["run"]
-    snap = load_snapshot(res.folder / "snapshot_4000.npz")
+    snap = load_snapshot(res.folder / f"snapshot_{TINY.total_steps}.npz")  # the last one: the final skills
     assert snap["option_w"].shape[:2] == (2, TINY.capacity_options)
     assert snap["table/option_valid"].shape == (2, TINY.capacity_options)
     for i in range(2):
@@ -95,8 +98,10 @@ def test_same_seed_twice_and_seed_alone_equals_batch(novelty_run):
         np.testing.assert_array_equal(again.metrics[k][0], v[1], err_msg=k)
 
 
-def test_prediction_error_motivation_runs():
-    cfg = dataclasses.replace(TINY, motivation="prediction_error", total_steps=2_000, snapshot_steps=())
+def test_prediction_error_motivation_runs_with_intra_option_learning():
+    cfg = with_overrides(TINY, ["motivation=prediction_error", "total_steps=2000", "snapshot_steps=[]",
+                                "options.intra_option=true"])
+    assert cfg.options.intra_option and cfg.motivation == "prediction_error" and cfg.snapshot_steps == ()
     res = run_development(cfg, seeds=[0], progress=False)
     r = res.metrics["intrinsic_reward"]
     # r = -1 + tanh(...) lies in [-1, 0) per step.
@@ -111,6 +116,13 @@ def test_bad_config_errors():
         DevelopmentConfig(chunk_steps=3_000)
     with pytest.raises(ValueError, match="unknown DevelopmentConfig key"):
         DevelopmentConfig.from_dict({"total_step": 10})
+    with pytest.raises(ValueError, match="unknown key 'init_valu'"):
+        with_overrides(TINY, ["options.init_valu=0"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        with_overrides(TINY, ["options.init_value"])
+    with pytest.raises(TypeError, match="total_steps"):
+        with_overrides(TINY, ["total_steps=many"])
+    assert with_overrides(TINY, ["options.init_value=0"]).options.init_value == 0.0
     with pytest.raises((ValueError, RuntimeError), match="capacity"):
         run_development(dataclasses.replace(TINY, capacity_nodes=16, snapshot_steps=()), seeds=[0, 1],
                         progress=False)
@@ -204,7 +216,8 @@ def test_interrupted_run_resumes_from_its_checkpoint_and_equals_uninterrupted(no
 
     seen = []
     res = run_development(TINY, seeds=[0, 1], out=out, progress=False, callback=lambda i: seen.append(i["step"]))
-    assert seen == [4_000]  # only the chunk after the checkpoint ran again
+    # only the chunks after the checkpoint (written at 3 000) ran again
+    assert seen == list(range(4_000, TINY.total_steps + 1, TINY.chunk_steps))
     assert not (out / "checkpoint.pkl").exists()
     for k in novelty_run.metrics:
         np.testing.assert_array_equal(res.metrics[k], novelty_run.metrics[k], err_msg=k)

@@ -80,7 +80,7 @@ def test_eviction_follows_the_rule(exact):
         # clustered states so some are clearly redundant
         s = (rng.integers(4, size=2) * 0.25 + rng.normal(0, 0.03, 2)).astype(np.float32)
         key = jax.random.key(100 + i)
-        cand = np.asarray(jax.random.randint(key, (25,), 0, cap))  # the candidates the device code draws
+        cand = np.asarray(novelty.eviction_candidates(key, 25, cap))  # the candidates the device code draws
         ref.insert(s, cand)
         mem = insert(mem, jnp.asarray(s), key)
         assert int(mem.count[1]) == min(i + 1, cap)
@@ -176,3 +176,14 @@ def test_capacity_one_memory():
         assert float(r) == pytest.approx(0.0 if i == 0 else -np.exp(-(i**2)), rel=1e-5)
     np.testing.assert_array_equal(np.asarray(mem.states[0, :, 0]), [0.0, 0.0])
     assert int(mem.nn_idx[0, 0]) == -1 and np.isinf(float(mem.nn_d2[0, 0]))
+
+
+def test_eviction_candidates_are_uniform_over_the_slots():
+    cap = 7
+    c = np.asarray(jax.vmap(lambda k: novelty.eviction_candidates(k, 25, cap))(
+        jax.random.split(jax.random.key(0), 2000))).ravel()
+    assert c.min() >= 0 and c.max() <= cap - 1
+    counts = np.bincount(c, minlength=cap)
+    expected = c.size / cap
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 30.0  # 6 degrees of freedom: P(chi2 > 30) < 1e-4

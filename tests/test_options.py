@@ -118,3 +118,39 @@ def test_vmap_over_seed_tables_agrees_with_single_calls():
         single = f(t, states[i], keys[i], o[i])
         for b, s in zip(batched, single, strict=True):
             np.testing.assert_array_equal(np.asarray(b[i]), np.asarray(s))
+
+
+def test_skill_update_matches_a_scalar_reference_for_both_rules():
+    """Intra-option learning updates every skill that may start in s with its own one-step target; the paper's
+    rule updates only the executing skill (checked against a plain Python loop over the slots)."""
+    from imrl_jax.learn import cmac
+
+    nodes, cluster = four_valley_snapshot()
+    table, slots = opt.build(nodes, cluster, SKILLS, capacity_nodes=64, capacity_options=8)
+    cfg = opt.OptionConfig()
+    params = cmac.make(jax.random.key(1), cfg.resolutions, cfg.n_tilings, n_codings=8)
+    rng = np.random.default_rng(2)
+    w = jnp.asarray(rng.normal(-50, 20, size=cmac.init_weights(params, 4, 0.0).shape).astype(np.float32))
+    gamma, action = 0.99, 1
+    for _ in range(20):
+        s = rng.random(4).astype(np.float32)
+        s_next = np.clip(s + rng.normal(0, 0.3, 4), 0, 1).astype(np.float32)
+        c, c_next = ref_cluster(nodes, cluster, s), ref_cluster(nodes, cluster, s_next)
+        executing = [slot for (src, _), slot in slots.items() if src == c] or [0]
+        for intra in (True, False):
+            learners = opt.skill_learners(table, jnp.int32(c), jnp.int32(executing[0]), intra)
+            got = np.asarray(opt.skill_update(params, w, table, jnp.asarray(s), jnp.int32(action),
+                                              jnp.asarray(s_next), jnp.int32(c_next), learners, cfg, gamma, 1.0))
+            want = np.asarray(w).copy()
+            for (src, dst), slot in slots.items():
+                learns = src == c and (intra or slot == executing[0])
+                assert bool(learners[slot]) == learns
+                if not learns:
+                    continue
+                r = -1000.0 if c_next not in (src, dst) else -1.0
+                ended = c_next != src
+                q_next = np.asarray(cmac.q_values(params, w, jnp.asarray(s_next), slot)).max()
+                y = r if ended else r + gamma * q_next
+                want = np.asarray(cmac.update(params, jnp.asarray(want), jnp.asarray(s), action, y, 1.0, slot))
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
+            assert not bool(learners[0])

@@ -98,3 +98,28 @@ def test_jit_and_vmap_agree():
     t1 = np.array([float(ql.one_step_target(a, b, False, GAMMA, m)) for a, b, m in zip(r, q, mask, strict=True)])
     t2 = np.asarray(jax.jit(jax.vmap(lambda a, b, m: ql.one_step_target(a, b, False, GAMMA, m)))(r, q, mask))
     np.testing.assert_allclose(t1, t2, rtol=1e-6)
+
+
+def test_epsilon_greedy_from_given_variates_matches_a_plain_reference():
+    """epsilon_greedy_u(u, q, ε, mask): u[0] < ε explores (the available entry with the largest u[1:]), otherwise
+    the available maximum of q, ties going to the tie with the largest u[1:]; uniform_int maps [0, 1) onto {0..n-1}."""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        n = int(rng.integers(1, 7))
+        q = rng.integers(-2, 2, n).astype(np.float32)  # many ties
+        mask = rng.random(n) < 0.7
+        u = rng.random(n + 1).astype(np.float32)
+        eps = float(rng.choice([0.0, 0.3, 1.0]))
+        got = int(ql.epsilon_greedy_u(jnp.asarray(u), jnp.asarray(q), eps, jnp.asarray(mask)))
+        if not mask.any():
+            want = 0
+        elif u[0] < eps:
+            want = max((i for i in range(n) if mask[i]), key=lambda i: u[1 + i])
+        else:
+            best = max(q[i] for i in range(n) if mask[i])
+            want = max((i for i in range(n) if mask[i] and q[i] == best), key=lambda i: u[1 + i])
+        assert got == want
+    for n in (1, 4, 2500):
+        us = jnp.asarray([0.0, 0.5, np.nextafter(np.float32(1), np.float32(0))], jnp.float32)
+        got = [int(ql.uniform_int(x, n)) for x in us]
+        assert got == [0, n // 2, n - 1]

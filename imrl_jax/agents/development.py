@@ -63,7 +63,7 @@ WINDOW_METRICS = (
     "n_choices",
     "intrinsic_reward",
 )
-CHUNK_METRICS = ("n_nodes", "n_clusters", "n_skills")
+CHUNK_METRICS = ("n_nodes", "n_clusters", "n_skills", "n_installed")  # n_installed: slots given a new skill
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,12 +208,16 @@ class DevelopmentAgent:
     def agent_step(self, st: AgentState, table: SkillTable) -> tuple[AgentState, StepLog]:
         c = self.config
         q = c.qlearning
-        k_next, k_choice, k_rand, k_eps, k_beta, k_mem = jax.random.split(st.key, 6)
+        k_next, k_u, k_mem = jax.random.split(st.key, 3)
+        # All of this step's uniform variates in one call (each call is a loop of its own on CPU).
+        n_o, n_a = c.capacity_options, self.env.n_actions
+        u = jax.random.uniform(k_u, (n_o + n_a + 4,))
+        u_choice, u_eps, u_rand, u_beta = u[: n_o + 1], u[n_o + 1 : n_o + n_a + 2], u[-2], u[-1]
 
         # 1. Choose an option where the last one ended (ε-greedy among the available ones).
         avail = options.available_in_cluster(table, st.cluster)
         q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, 0)
-        chosen = qlearning.epsilon_greedy(k_choice, q_top, q.epsilon, avail)
+        chosen = qlearning.epsilon_greedy_u(u_choice, q_top, q.epsilon, avail)
         option = jnp.where(st.need_choice, chosen, st.option)
         s_start = jnp.where(st.need_choice, st.s, st.s_start)
         smdp = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), qlearning.smdp_start(), st.smdp)
@@ -221,8 +225,8 @@ class DevelopmentAgent:
         # 2. The option acts.
         is_skill = option != options.EXPLORATION
         q_opt = cmac.q_values(st.option_cmac, st.option_w, st.s, option)
-        skill_action = qlearning.epsilon_greedy(k_eps, q_opt, q.epsilon)
-        random_action = jax.random.randint(k_rand, (), 0, self.env.n_actions, jnp.int32)
+        skill_action = qlearning.epsilon_greedy_u(u_eps, q_opt, q.epsilon)
+        random_action = qlearning.uniform_int(u_rand, n_a)
         action = jnp.where(is_skill, skill_action, random_action)
 
         # 3. The domain steps.
@@ -230,15 +234,21 @@ class DevelopmentAgent:
         s_next = scale(obs, self.bounds)
         cluster_next = options.nearest_cluster(table, s_next)
         outcome = options.outcome_in_cluster(table, option, cluster_next)
-        ended = options.terminates_in_cluster(table, option, cluster_next, k_beta, c.options.beta)
+        ended = options.terminates_in_cluster_u(table, option, cluster_next, u_beta, c.options.beta)
 
         # 4. The skill learns from its pseudo-reward (the exploration option learns nothing).
-        r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
-        q_opt_next = cmac.q_values(st.option_cmac, st.option_w, s_next, option)
-        y_o = qlearning.one_step_target(r_o, q_opt_next, ended, q.gamma)
-        option_w = cmac.update(
-            st.option_cmac, st.option_w, st.s, action, y_o, jnp.where(is_skill, q.lr, 0.0), option
-        )
+        #    With options.intra_option every skill that may start in s learns from this transition instead.
+        if c.options.intra_option:
+            learners = options.skill_learners(table, st.cluster, option, True)
+            option_w = options.skill_update(st.option_cmac, st.option_w, table, st.s, action, s_next, cluster_next,
+                                            learners, c.options, q.gamma, q.lr)
+        else:
+            r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
+            q_opt_next = cmac.q_values(st.option_cmac, st.option_w, s_next, option)
+            y_o = qlearning.one_step_target(r_o, q_opt_next, ended, q.gamma)
+            option_w = cmac.update(
+                st.option_cmac, st.option_w, st.s, action, y_o, jnp.where(is_skill, q.lr, 0.0), option
+            )
 
         # 5. Intrinsic reward of the transition under the executing option, then store it.
         r_i, memory = self.mechanism.observe(st.memory, option, st.s, s_next, k_mem, c.motivation_config)
@@ -454,9 +464,12 @@ def run_development(
         graphs = [IFIGE.from_arrays(d) for d in ck["graphs"]]
         partitions, slots, skill_lists = ck["partitions"], ck["slots"], ck["skill_lists"]
         win_sums, chunk_vals, graphs_kept, timings = ck["win_sums"], ck["chunk_vals"], ck["graphs_kept"], ck["timings"]
+        for k in CHUNK_METRICS:  # a checkpoint written before a metric existed: zeros for the chunks done
+            chunk_vals.setdefault(k, [[0] * n for _ in chunk_vals["n_nodes"]])
         if progress:
             print(f"[development {c.motivation}] resuming {folder} at step {ck['steps_done']}", flush=True)
     for chunk in range(start_chunk, n_chunks):
+        installed = np.zeros(n, int)
         tc = time.perf_counter()
         carry, (s, a, s2), sums = agent.run_chunk(carry, tables)
         jax.block_until_ready(sums)
@@ -496,10 +509,13 @@ def run_development(
                     graphs_kept.setdefault(steps_done, []).append(_graph_record(env, graph, partitions[i]))
             tables = shard(options.stack(new_tables))
             carry = agent.reset_slots(carry, fresh)
+            installed = fresh.sum(axis=1)
             timings["ogahc_s"] += time.perf_counter() - to
 
         for k in CHUNK_METRICS:
-            if k == "n_nodes":
+            if k == "n_installed":
+                chunk_vals[k].append(installed.tolist())
+            elif k == "n_nodes":
                 chunk_vals[k].append([g.n_nodes for g in graphs])
             elif k == "n_clusters":
                 chunk_vals[k].append([p.n_clusters if p is not None else 0 for p in partitions])

@@ -398,13 +398,16 @@ class TaskAgent:
         q = c.qlearning
         table = skills.table
         opt_cmac = cmac.CMACParams(skills.option_offsets, c.options.resolutions, c.options.n_tilings)
-        k_next, k_choice, k_eps, k_task = jax.random.split(st.key, 4)
+        k_next, k_u, k_task = jax.random.split(st.key, 3)
         task = st.env_state.task
+        # Both ε-greedy draws of this step from one call (each call is a loop of its own on CPU).
+        u = jax.random.uniform(k_u, (self.n_choices + self.env.n_actions + 2,))
+        u_choice, u_eps = u[: self.n_choices + 1], u[self.n_choices + 1 :]
 
         # 1. Choose where the last choice ended.
         avail = self.choices_available(table, st.cluster)
         q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, task)
-        chosen = qlearning.epsilon_greedy(k_choice, q_top, q.epsilon, avail)
+        chosen = qlearning.epsilon_greedy_u(u_choice, q_top, q.epsilon, avail)
         choice = jnp.where(st.need_choice, chosen, st.choice)
         s_start = jnp.where(st.need_choice, st.s, st.s_start)
         smdp = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), qlearning.smdp_start(), st.smdp)
@@ -413,7 +416,7 @@ class TaskAgent:
         is_skill = choice < self.n_options
         opt = jnp.where(is_skill, choice, options.EXPLORATION)
         q_opt = cmac.q_values(opt_cmac, st.option_w, st.s, opt)
-        action = jnp.where(is_skill, qlearning.epsilon_greedy(k_eps, q_opt, q.epsilon), choice - self.n_options)
+        action = jnp.where(is_skill, qlearning.epsilon_greedy_u(u_eps, q_opt, q.epsilon), choice - self.n_options)
 
         # 3. The domain steps.
         obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
@@ -426,7 +429,13 @@ class TaskAgent:
         r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
         y_o = qlearning.one_step_target(r_o, cmac.q_values(opt_cmac, st.option_w, s_next, opt), skill_ended, q.gamma)
         lr_o = jnp.where(is_skill & c.learn_options, q.lr, 0.0)
-        option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
+        if c.options.intra_option and c.learn_options:
+            # Every skill that may start in s learns from this transition, whichever choice acted.
+            learners = options.skill_learners(table, st.cluster, opt, True)
+            option_w = options.skill_update(opt_cmac, st.option_w, table, st.s, action, s_next, cluster_next,
+                                            learners, c.options, q.gamma, q.lr)
+        else:
+            option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
 
         # 5. Top level: SMDP Q-learning on the external reward of this task.
         smdp = qlearning.smdp_accumulate(smdp, reward, q.gamma)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imrl_jax import ops
 from imrl_jax.graph.transition_graph import TransitionGraph
 
 
@@ -40,7 +41,7 @@ def _nearest(points_t, nodes_t):
 
     def block(x):
         d2 = sum((x[k][:, None] - nodes_t[k][None, :]) ** 2 for k in range(d))
-        return jnp.argmin(d2, axis=1)
+        return ops.argmin(d2, axis=1)
 
     return jax.lax.map(block, p).reshape(-1)[:n]
 
@@ -77,7 +78,7 @@ def farthest_point_init(states_t, n_nodes: int, key):
 
     def body(i, carry):
         chosen, min_d2 = carry
-        nxt = jnp.argmax(min_d2).astype(jnp.int32)
+        nxt = ops.argmax(min_d2).astype(jnp.int32)
         d2 = sum((states_t[k] - states_t[k, nxt]) ** 2 for k in range(d))
         return chosen.at[i].set(nxt), jnp.minimum(min_d2, d2)
 

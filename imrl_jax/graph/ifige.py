@@ -37,6 +37,7 @@ import numpy as np
 from flax import struct
 from scipy.spatial import cKDTree
 
+from imrl_jax import ops
 from imrl_jax.graph.transition_graph import TransitionGraph
 
 KMEANS_ITERATIONS = 10  # ALGORITHMS.md §2 step 4: at most 10 iterations of the 2-means split [D]
@@ -158,7 +159,7 @@ def _insert_row(row, s, sn, a, t, d2):
     rs, rn, ra, rt, rd = row
     empty = rt < 0
     has_empty = jnp.any(empty)
-    slot = jnp.where(has_empty, jnp.argmax(empty), jnp.argmin(rt))
+    slot = jnp.where(has_empty, ops.argmax(empty), ops.argmin(rt))
     keep = has_empty | (t > rt[slot])
     return (
         rs.at[:, slot].set(jnp.where(keep, s, rs[:, slot])),
@@ -209,7 +210,7 @@ def _settle(st: IFIGEState, x, active) -> IFIGEState:
     row_s, row_n, row_a, row_t, row_d2 = row
     # OUT: x's exemplars whose nearest node is now another one (ties go to the lower index, as argmin does).
     d2_row = _d2_nodes(jnp.moveaxis(row_s, -2, 0), st.nodes, st.valid)  # (m, C)
-    nn_row = jnp.argmin(d2_row, axis=-1)
+    nn_row = ops.argmin(d2_row, axis=-1)
     out = active & (row_t >= 0) & (nn_row != x)
 
     # IN: exemplars of other nodes that x is now nearer to than their own node.
@@ -229,7 +230,7 @@ def _newest(scores, n, m):
 
     def pick(k, carry):
         sc, idx = carry
-        j = jnp.argmax(sc).astype(jnp.int32)
+        j = ops.argmax(sc).astype(jnp.int32)
         return sc.at[j].set(-1), idx.at[k].set(j)
 
     return jax.lax.fori_loop(0, jnp.minimum(n, m), pick, (scores, jnp.zeros((m,), jnp.int32)))[1]
@@ -259,14 +260,14 @@ def _hand_over(st: IFIGEState, x, row, d2_row, nn_row, out, d2_x, incoming) -> I
 
     # OUT, continued: gather each leaver's target row once (the first leaver with that target holds the buffer).
     same = out[:, None] & out[None, :] & (nn_row[:, None] == nn_row[None, :])
-    rep = jnp.argmax(same, axis=1)  # for a leaver j: the first leaver with the same target
+    rep = ops.argmax(same, axis=1)  # for a leaver j: the first leaver with the same target
     targets = _get_rows(st, nn_row)  # (m, ...) one row per leaver
 
     d2_leaver = jnp.take_along_axis(d2_row, nn_row[:, None], axis=1)[:, 0]  # (m,) distance to the new node
 
     def out_body(carry):
         bufs, mask = carry
-        j = jnp.argmax(mask)
+        j = ops.argmax(mask)
         r = rep[j]
         one = jax.tree.map(lambda b: b[r], bufs)
         one = _insert_row(one, row_s[:, j], row_n[:, j], row_a[j], row_t[j], d2_leaver[j])
@@ -301,7 +302,7 @@ def _split(st: IFIGEState, v, zeta) -> IFIGEState:
     c, m = st.ex_time.shape
     pair_d2 = sum((s_v[k][:, None] - s_v[k][None, :]) ** 2 for k in range(s_v.shape[0]))
     pair_d2 = jnp.where(mask[:, None] & mask[None, :], pair_d2, -1.0)
-    flat = jnp.argmax(pair_d2)
+    flat = ops.argmax(pair_d2)
     i, j = flat // m, flat % m
     need = pair_d2[i, j] > zeta**2
     # Seed the first centre (which keeps v's slot) with the older exemplar of the pair: independent of slot order.
@@ -328,7 +329,7 @@ def _transition(st: IFIGEState, s, a, sn, alpha, zeta) -> IFIGEState:
     """Process one transition (steps 1-4 of the module docstring); s, sn (d,); requires n_nodes >= 1."""
     t = st.step
     d2_s = _d2_nodes(s, st.nodes, st.valid)  # (C,)
-    v = jnp.argmin(d2_s).astype(jnp.int32)
+    v = ops.argmin(d2_s).astype(jnp.int32)
     st = _set_rows(st, v, _insert_row(_get_rows(st, v), s, sn, a, t, d2_s[v]))
 
     # Forces of Alg. 1 lines 5-9 with T = T_v.
@@ -336,7 +337,7 @@ def _transition(st: IFIGEState, s, a, sn, alpha, zeta) -> IFIGEState:
     S, SN = st.ex_s[:, v], st.ex_next[:, v]  # (d, m)
     mask = st.ex_time[v] >= 0
     mean_s, n_s = _masked_mean(S, mask)
-    nn_next = jnp.argmin(_d2_nodes(SN, st.nodes, st.valid), axis=-1)  # (m,)
+    nn_next = ops.argmin(_d2_nodes(SN, st.nodes, st.valid), axis=-1)  # (m,)
     mean_out, n_out = _masked_mean(st.nodes[:, nn_next] - SN + S, mask)
     # Incoming: transitions of T_v whose s' is nearest to v; NN_V(s) = v for every s in S_v (the invariant).
     mean_in, n_in = _masked_mean(vpos[:, None] - S + SN, mask & (nn_next == v))

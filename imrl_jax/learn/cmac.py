@@ -120,6 +120,33 @@ def update(
     return weights.at[coding, action, tilings, idx].add(delta)
 
 
+def q_values_all(params: CMACParams, weights: jax.Array, state: jax.Array) -> jax.Array:
+    """Q(state, ·) of every coding at once: (n_codings, n_actions)."""
+    codings = jnp.arange(params.n_codings)
+    idx = jax.vmap(lambda c: tile_indices(params, state, c))(codings)  # (n_codings, n_tilings)
+    active = weights[codings[:, None], :, jnp.arange(params.n_tilings)[None, :], idx]  # (n_codings, n_tilings, A)
+    return active.sum(axis=1)
+
+
+def update_all(
+    params: CMACParams,
+    weights: jax.Array,
+    state: jax.Array,
+    action: jax.Array | int,
+    targets: jax.Array,
+    lrs: jax.Array,
+) -> jax.Array:
+    """`update` of every coding c toward targets[c] with learning rate lrs[c] (both (n_codings,)), all for the
+    same state and action. A coding with lr 0 is left exactly as it was."""
+    codings = jnp.arange(params.n_codings)[:, None]
+    tilings = jnp.arange(params.n_tilings)[None, :]
+    idx = jax.vmap(lambda c: tile_indices(params, state, c))(jnp.arange(params.n_codings))
+    q = weights[codings, action, tilings, idx].sum(axis=1)  # (n_codings,)
+    delta = jnp.asarray(lrs, jnp.float32) * (jnp.asarray(targets, jnp.float32) - q) / params.n_tilings
+    delta = jnp.where(jnp.asarray(lrs) != 0, delta, 0.0)  # no NaN/inf leaks into codings that do not learn
+    return weights.at[codings, action, tilings, idx].add(delta[:, None])
+
+
 def nbytes_per_coding(params: CMACParams, n_actions: int, itemsize: int = 4) -> int:
     """Bytes of one coding's table: tiles_per_tiling × n_tilings × n_actions × itemsize."""
     return int(params.tiles_per_tiling * params.n_tilings * n_actions * itemsize)

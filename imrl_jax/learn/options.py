@@ -22,6 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from imrl_jax import ops
+from imrl_jax.learn import cmac
+
 EXPLORATION = 0  # slot of the exploration option
 
 # Outcome codes of one step of an option.
@@ -38,6 +41,10 @@ class OptionConfig:
     init_value: float = -100.0  # paper §4.1.2: option value functions initialised to −100
     resolutions: tuple[int, ...] = (7, 7, 5, 5)  # paper §4.1.2: 7²·5² tiles, higher resolution for x and y
     n_tilings: int = 10  # paper §4.1.2: 10 independent tilings
+    # [D] False = the paper's rule (§4.1.2, ALGORITHMS.md §5): a skill learns only from the steps it executes.
+    # True = intra-option Q-learning (Sutton, Precup & Singh 1999): every skill whose initiation set holds s learns
+    # from each transition (s, a, s'), whoever chose a (docs/tasks.md gives the evidence).
+    intra_option: bool = struct.field(pytree_node=False, default=False)
 
 
 @struct.dataclass
@@ -85,7 +92,7 @@ def stack(tables: Sequence[SkillTable]) -> SkillTable:
 def nearest_cluster(table: SkillTable, s: jax.Array) -> jax.Array:
     """Cluster of the valid node nearest to s (d,): () int32; −1 when the table has no nodes."""
     d2 = jnp.sum((table.nodes - s[None, :]) ** 2, axis=-1)
-    i = jnp.argmin(jnp.where(table.node_valid, d2, jnp.inf))
+    i = ops.argmin(jnp.where(table.node_valid, d2, jnp.inf))
     return jnp.where(jnp.any(table.node_valid), table.node_cluster[i], -1)
 
 
@@ -116,7 +123,12 @@ def outcome(table: SkillTable, o: jax.Array, s_next: jax.Array) -> jax.Array:
 
 def terminates_in_cluster(table: SkillTable, o, cluster, key: jax.Array, beta: float = 0.05) -> jax.Array:
     """() bool. Exploration: Bernoulli(β). Skill: cluster != src[o]. An empty (invalid) slot ends at once."""
-    explore_ends = jax.random.uniform(key) < beta
+    return terminates_in_cluster_u(table, o, cluster, jax.random.uniform(key), beta)
+
+
+def terminates_in_cluster_u(table: SkillTable, o, cluster, u: jax.Array, beta: float = 0.05) -> jax.Array:
+    """`terminates_in_cluster` with the exploration option's variate given: u () uniform in [0, 1)."""
+    explore_ends = u < beta
     skill_ends = (cluster != table.option_src[o]) | ~table.option_valid[o]
     return jnp.where(o == EXPLORATION, explore_ends, skill_ends)
 
@@ -130,6 +142,33 @@ def pseudo_reward(outcome_code, step_reward: float = -1.0, failure_reward: float
     """Skill pseudo-reward of one step: `failure_reward` on FAILURE (replacing the step reward), else
     `step_reward` (paper §4.1.2)."""
     return jnp.where(outcome_code == FAILURE, failure_reward, step_reward).astype(jnp.float32)
+
+
+def skill_learners(table: SkillTable, cluster: jax.Array, executing: jax.Array, intra_option: bool) -> jax.Array:
+    """(O,) bool: the skill slots that learn from a transition out of a state of `cluster` while option
+    `executing` runs. Paper rule: only the executing skill. Intra-option: every valid skill that may start there.
+    Exploration (slot 0) never learns."""
+    o = jnp.arange(table.option_src.shape[0])
+    if intra_option:
+        mask = table.option_valid & (table.option_src == cluster) & (cluster >= 0)
+    else:
+        mask = (o == executing) & table.option_valid
+    return mask & (o != EXPLORATION)
+
+
+def skill_update(params, weights: jax.Array, table: SkillTable, s: jax.Array, action: jax.Array, s_next: jax.Array,
+                 cluster_next: jax.Array, learners: jax.Array, config: OptionConfig, gamma: float,
+                 lr: float) -> jax.Array:
+    """One-step Q-learning of every skill in `learners` (O,) bool on the transition (s, action, s_next), with
+    s_next (d,) in `cluster_next`: y_o = r_o + γ max Q_o(s') (y_o = r_o where o terminates), r_o its
+    pseudo-reward. params/weights: the option codings, one per slot (`imrl_jax.learn.cmac`). Returns new weights."""
+    slots = jnp.arange(table.option_src.shape[0])
+    outcome = jax.vmap(outcome_in_cluster, in_axes=(None, 0, None))(table, slots, cluster_next)
+    ended = (cluster_next != table.option_src) | ~table.option_valid
+    r = pseudo_reward(outcome, config.step_reward, config.failure_reward)
+    q_next = cmac.q_values_all(params, weights, s_next).max(axis=1)
+    y = jnp.where(ended, r, r + gamma * q_next)
+    return cmac.update_all(params, weights, s, action, y, jnp.where(learners, lr, 0.0))
 
 
 # ---------------------------------------------------------------- host side

@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from imrl_jax import ops
+
 
 @struct.dataclass
 class QLearningConfig:
@@ -73,17 +75,26 @@ def smdp_target_closed(rewards, gamma: float, next_q, terminated=False, next_mas
 
 def _uniform_among(key: jax.Array, mask: jax.Array) -> jax.Array:
     """Index drawn uniformly among the True entries of mask (n,); 0 if there are none."""
-    u = jax.random.uniform(key, mask.shape)
-    return jnp.argmax(jnp.where(mask, u, -1.0)).astype(jnp.int32)
+    return _uniform_among_u(jax.random.uniform(key, mask.shape), mask)
+
+
+def _uniform_among_u(u: jax.Array, mask: jax.Array) -> jax.Array:
+    """As `_uniform_among`, from n given uniform variates u (n,)."""
+    return ops.argmax(jnp.where(mask, u, -1.0))
 
 
 def greedy(key: jax.Array, q: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     """argmax of q (n,) over the available entries, ties broken uniformly at random. Returns () int32;
     0 if nothing is available."""
+    return greedy_u(jax.random.uniform(key, q.shape), q, mask)
+
+
+def greedy_u(u: jax.Array, q: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """`greedy` with its tie-breaking variates given: u (n,) uniform in [0, 1)."""
     if mask is None:
         mask = jnp.ones(q.shape, bool)
     best = jnp.max(jnp.where(mask, q, -jnp.inf))
-    return _uniform_among(key, mask & (q == best))
+    return _uniform_among_u(u, mask & (q == best))
 
 
 def epsilon_greedy(key: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None = None) -> jax.Array:
@@ -91,8 +102,23 @@ def epsilon_greedy(key: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None
 
     Returns () int32, always an available index (0 if the mask is all False, e.g. the exploration option).
     """
+    return epsilon_greedy_u(jax.random.uniform(key, (q.shape[0] + 1,)), q, epsilon, mask)
+
+
+def epsilon_greedy_u(u: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None = None) -> jax.Array:
+    """`epsilon_greedy` from given variates u (n + 1,) uniform in [0, 1): u[0] decides whether to explore, u[1:]
+    draw the random choice or break the greedy ties (only one of the two is used, so they may share).
+
+    The hot loops draw all of a step's variates in one `jax.random.uniform` call: on CPU each call is a rolled
+    threefry loop of its own, and a dozen of them per step cost about a third of the step (measured).
+    """
     if mask is None:
         mask = jnp.ones(q.shape, bool)
-    k_explore, k_rand, k_greedy = jax.random.split(key, 3)
-    explore = jax.random.uniform(k_explore) < epsilon
-    return jnp.where(explore, _uniform_among(k_rand, mask), greedy(k_greedy, q, mask))
+    explore = u[0] < epsilon
+    rand = _uniform_among_u(u[1:], mask)
+    return jnp.where(explore, rand, greedy_u(u[1:], q, mask))
+
+
+def uniform_int(u: jax.Array, n: int) -> jax.Array:
+    """An integer uniform on {0, ..., n−1} from a uniform variate u in [0, 1): () int32."""
+    return jnp.minimum(jnp.floor(u * n).astype(jnp.int32), n - 1)

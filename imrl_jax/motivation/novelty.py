@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from imrl_jax import ops
+
 
 @struct.dataclass
 class NoveltyConfig:
@@ -63,17 +65,22 @@ def init(n_options: int, capacity: int = 2500, dim: int = 4) -> NoveltyMemory:
 
 
 def _sq_dist(x: jax.Array, s: jax.Array) -> jax.Array:
-    """Squared distances (C,) between the columns of x (d, C) and s (d,)."""
-    return jnp.sum((x - s[:, None]) ** 2, axis=0)
+    """Squared distances (C,) between the columns of x (d, C) and s (d,).
+
+    Written as d elementwise terms, not `jnp.sum(..., axis=0)`: XLA's CPU backend fuses these (and the gather of
+    the option's rows) into one loop, where the reduction over the short middle axis went to a separate, slower
+    kernel (measured: ~2x on the whole observe)."""
+    return sum((x[i] - s[i]) ** 2 for i in range(x.shape[0]))
 
 
 def _nearest(memory: NoveltyMemory, option, s: jax.Array, k: int):
     """Squared distances (C,) to the stored states (inf where invalid) and the k nearest: (d2, (k,) d2, (k,) slot)."""
     if k > memory.capacity:
         raise ValueError(f"k={k} exceeds the memory capacity {memory.capacity}")
-    d2 = jnp.where(memory.valid(option), _sq_dist(memory.states[option], s), jnp.inf)
-    neg, ids = jax.lax.top_k(-d2, k)
-    return d2, -neg, ids
+    # top_k takes the negated distances straight from the fused distance loop (no separate negation pass).
+    neg_d2 = jnp.where(memory.valid(option), -_sq_dist(memory.states[option], s), -jnp.inf)
+    neg, ids = jax.lax.top_k(neg_d2, k)
+    return -neg_d2, -neg, ids
 
 
 def _reward_from(near_d2, b):
@@ -107,9 +114,26 @@ def observe(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, b: 
     return r, _insert(memory, option, option_w, s, d2, key, n_candidates, exact)
 
 
+def eviction_candidates(key: jax.Array, n_candidates: int, capacity: int) -> jax.Array:
+    """Slots of the stored states compared for eviction: (n_candidates,) int32, uniform with replacement.
+
+    The key's bits are spread over the candidates by a counter hash (murmur3's 32-bit finaliser of key ^ i·φ)
+    instead of another threefry call: on CPU each `jax.random` call is a loop of its own, and this one cost ~15 %
+    of an observe (measured). The key itself comes from threefry, so the candidates are as random as its bits."""
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    k0, k1 = data.reshape(-1)[0].astype(jnp.uint32), data.reshape(-1)[-1].astype(jnp.uint32)
+    x = k0 ^ (jnp.arange(n_candidates, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + k1)
+    x = (x ^ (x >> 16)) * jnp.uint32(0x85EBCA6B)
+    x = (x ^ (x >> 13)) * jnp.uint32(0xC2B2AE35)
+    x = x ^ (x >> 16)
+    u = (x >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)  # 24 bits: exact in float32, u in [0, 1)
+    return jnp.minimum(jnp.floor(u * capacity).astype(jnp.int32), capacity - 1)
+
+
 def _insert(memory, option, option_w, s, d2, key, n_candidates, exact) -> NoveltyMemory:
     """Write s into `option`'s memory, given d2 (C,): squared distances to every slot, inf where invalid.
-    (Taking the nearest neighbours from the reward's top-k instead of an argmin here measured slower.)"""
+    (Reading the new state's nearest neighbour off the reward's top-k instead of the argmin below made XLA copy
+    the whole memory every step: measured 25x slower.)"""
     cap = memory.capacity
     idx = jnp.arange(cap)
     count = memory.count[option]
@@ -117,7 +141,7 @@ def _insert(memory, option, option_w, s, d2, key, n_candidates, exact) -> Novelt
     full = count >= cap
     nn_d2, nn_idx = memory.nn_d2[option], memory.nn_idx[option]
 
-    cand = jax.random.randint(key, (n_candidates,), 0, cap)
+    cand = eviction_candidates(key, n_candidates, cap)
     if exact:
         x = memory.states[option]  # (d, C)
         xc = x[:, cand]  # (d, n_candidates)
@@ -126,13 +150,13 @@ def _insert(memory, option, option_w, s, d2, key, n_candidates, exact) -> Novelt
         cand_nn = jnp.min(dc, axis=1)
     else:
         cand_nn = nn_d2[cand]
-    best = jnp.argmin(cand_nn)
+    best = ops.argmin(cand_nn)
     slot = jnp.where(full, cand[best], count)
 
     others = valid & (idx != slot)
     # The new state's nearest stored neighbour other than the slot it goes to.
     d2_others = jnp.where(others, d2, jnp.inf)
-    own = jnp.argmin(d2_others)
+    own = ops.argmin(d2_others)
     own_d2 = d2_others[own]
     new_nn = jnp.minimum(own_d2, d2[slot])  # over all stored states, the candidate in `slot` included
     keep = ~(full & (new_nn <= cand_nn[best]))

@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from imrl_jax import ops
+
 
 @struct.dataclass
 class PredictionErrorConfig:
@@ -60,8 +62,10 @@ def _neighbours(model: PredictionModel, option, s: jax.Array, k: int):
     """Slots (k,) of the k stored start states nearest to s, and which of them are real (k,) bool."""
     if k > model.capacity:
         raise ValueError(f"k={k} exceeds the model capacity {model.capacity}")
-    d2 = jnp.sum((model.starts[option] - s[:, None]) ** 2, axis=0)
-    neg, ids = jax.lax.top_k(jnp.where(model.valid(option), -d2, -jnp.inf), k)
+    x = model.starts[option]
+    # d elementwise terms rather than a sum over the short middle axis: one fused loop on CPU (see novelty).
+    neg_d2 = -sum((x[i] - s[i]) ** 2 for i in range(x.shape[0]))
+    neg, ids = jax.lax.top_k(jnp.where(model.valid(option), neg_d2, -jnp.inf), k)
     return ids, jnp.isfinite(neg)
 
 
@@ -113,7 +117,7 @@ def _write(model, option, option_w, s, s2, ids, real) -> PredictionModel:
     count = model.count[option]
     full = count >= model.capacity
     age = jnp.where(real, model.stamp[option, ids], jnp.iinfo(jnp.int32).max)
-    slot = jnp.where(full, ids[jnp.argmin(age)], count)
+    slot = jnp.where(full, ids[ops.argmin(age)], count)
     t = model.clock[option]
     return PredictionModel(
         starts=model.starts.at[option_w, :, slot].set(s),
