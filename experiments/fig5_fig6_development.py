@@ -57,6 +57,7 @@ def main(argv=None):
         print(f"  {m:17s} initial                  {figures.PAPER_INITIAL_SUCCESS:5.2f}    {s['initial']:5.2f}"
               f"  (first 5k bin with >= 20 skill endings: {s['initial_step'] // 1000}k)")
         print(f"  {m:17s} around 1e5 steps         {figures.PAPER_SUCCESS_AT_1E5[m]:5.2f}    {s['at_1e5']:5.2f}")
+        print(f"  {m:17s} second half, pooled       –       {s['second_half']:5.2f} ± {s['second_half_sem']:.2f} (SEM)")
         print(f"  {m:17s} skills at the end        {8:5d}    {' '.join(str(int(k)) for k in n_skills)}")
     print("\nFigure 6 (share of choices that explore, mean over seeds)")
     for m, res in results.items():

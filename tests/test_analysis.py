@@ -20,3 +20,28 @@ def test_mean_sem_ignores_nan_against_a_plain_reference():
         else:
             sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1))
             assert math.isclose(sem[j], sd / math.sqrt(len(vals)))
+
+
+def test_success_summary_second_half_pools_each_seed_then_averages():
+    """second_half = mean over seeds of (successes / endings) over the second half of the windows, with its SEM;
+    at_1e5 averages the seed-mean ratios of the 5 000-step bins in (90k, 110k]."""
+    from types import SimpleNamespace
+
+    from imrl_jax.analysis import figures
+
+    rng = np.random.default_rng(3)
+    n_seeds, n_win = 4, 150  # 1 000-step windows, 150 000 steps
+    ns = rng.integers(0, 5, (n_seeds, n_win))
+    nf = rng.integers(0, 5, (n_seeds, n_win))
+    res = SimpleNamespace(config=SimpleNamespace(window=1000), metrics={"n_successes": ns, "n_failures": nf})
+    s = figures.success_summary(res)
+    per_seed = [ns[i, 75:].sum() / (ns[i, 75:].sum() + nf[i, 75:].sum()) for i in range(n_seeds)]
+    assert abs(s["second_half"] - np.mean(per_seed)) < 1e-12
+    assert abs(s["second_half_sem"] - np.std(per_seed, ddof=1) / np.sqrt(n_seeds)) < 1e-12
+    bins = []
+    for b in (95, 100, 105, 110):  # bin ends in (90k, 110k]
+        lo = b - 5
+        r = [ns[i, lo:b].sum() / max(ns[i, lo:b].sum() + nf[i, lo:b].sum(), 1) for i in range(n_seeds)
+             if ns[i, lo:b].sum() + nf[i, lo:b].sum() > 0]
+        bins.append(np.mean(r))
+    assert abs(s["at_1e5"] - np.mean(bins)) < 1e-12

@@ -123,8 +123,17 @@ def success_summary(res, bin_steps: int = 5_000, min_endings: int = 20) -> dict[
     first = float(m[enough[0]]) if enough.size else float("nan")
     near = (x > 90_000) & (x <= 110_000)
     at_1e5 = float(np.nanmean(m[near])) if np.any(near & np.isfinite(m)) else float("nan")
+    # Single bins hold tens of skill endings per seed, so they swing by ±0.3 between runs; the second half of the
+    # run pooled per seed (all its successes over all its endings), then mean ± SEM over seeds, is steadier.
+    half = res.metrics["n_successes"].shape[1] // 2
+    succ = res.metrics["n_successes"][:, half:].sum(axis=1)
+    ends_half = ends[:, half:].sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        per_seed = np.where(ends_half > 0, succ / np.maximum(ends_half, 1), np.nan)
+    mean, sem = mean_sem(per_seed)
     return {"initial": first, "initial_step": int(x[enough[0]]) if enough.size else -1, "at_1e5": at_1e5,
-            "final": float(m[finite[-1]]) if finite.size else float("nan")}
+            "final": float(m[finite[-1]]) if finite.size else float("nan"),
+            "second_half": float(mean), "second_half_sem": float(sem)}
 
 
 def plot_agent_graphs(res, path, seed_index: int = 0) -> None:
