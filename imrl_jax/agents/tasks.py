@@ -426,15 +426,16 @@ class TaskAgent:
         # 4. The running skill learns from its pseudo-reward only.
         outcome = options.outcome_in_cluster(table, opt, cluster_next)
         skill_ended = cluster_next != table.option_src[opt]
-        r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
-        y_o = qlearning.one_step_target(r_o, cmac.q_values(opt_cmac, st.option_w, s_next, opt), skill_ended, q.gamma)
-        lr_o = jnp.where(is_skill & c.learn_options, q.lr, 0.0)
         if c.options.intra_option and c.learn_options:
             # Every skill that may start in s learns from this transition, whichever choice acted.
             learners = options.skill_learners(table, st.cluster, opt, True)
             option_w = options.skill_update(opt_cmac, st.option_w, table, st.s, action, s_next, cluster_next,
                                             learners, c.options, q.gamma, q.lr)
         else:
+            r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
+            q_next = cmac.q_values(opt_cmac, st.option_w, s_next, opt)
+            y_o = qlearning.one_step_target(r_o, q_next, skill_ended, q.gamma)
+            lr_o = jnp.where(is_skill & c.learn_options, q.lr, 0.0)
             option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
 
         # 5. Top level: SMDP Q-learning on the external reward of this task.

@@ -81,7 +81,8 @@ def init_weights(params: CMACParams, n_actions: int, init_value: float) -> jax.A
 
 
 def tile_indices(params: CMACParams, state: jax.Array, coding: jax.Array | int = 0) -> jax.Array:
-    """Flat index of the active tile in each tiling of `coding`: (n_tilings,) int32. `state` is (d,) in [0, 1]."""
+    """Flat index of the active tile in each tiling of `coding`: (n_tilings,) int32, or (K, n_tilings) for a
+    vector of K codings. `state` is (d,) in [0, 1]."""
     res = jnp.asarray(params.resolutions, jnp.float32)
     s = jnp.clip(jnp.asarray(state, jnp.float32), 0.0, 1.0)
     offsets = params.offsets[coding]  # (n_tilings, d)
@@ -123,7 +124,7 @@ def update(
 def q_values_all(params: CMACParams, weights: jax.Array, state: jax.Array) -> jax.Array:
     """Q(state, ·) of every coding at once: (n_codings, n_actions)."""
     codings = jnp.arange(params.n_codings)
-    idx = jax.vmap(lambda c: tile_indices(params, state, c))(codings)  # (n_codings, n_tilings)
+    idx = tile_indices(params, state, codings)  # (n_codings, n_tilings): tile_indices broadcasts over codings
     active = weights[codings[:, None], :, jnp.arange(params.n_tilings)[None, :], idx]  # (n_codings, n_tilings, A)
     return active.sum(axis=1)
 
@@ -140,7 +141,7 @@ def update_all(
     same state and action. A coding with lr 0 is left exactly as it was."""
     codings = jnp.arange(params.n_codings)[:, None]
     tilings = jnp.arange(params.n_tilings)[None, :]
-    idx = jax.vmap(lambda c: tile_indices(params, state, c))(jnp.arange(params.n_codings))
+    idx = tile_indices(params, state, codings[:, 0])  # (n_codings, n_tilings)
     q = weights[codings, action, tilings, idx].sum(axis=1)  # (n_codings,)
     delta = jnp.asarray(lrs, jnp.float32) * (jnp.asarray(targets, jnp.float32) - q) / params.n_tilings
     delta = jnp.where(jnp.asarray(lrs) != 0, delta, 0.0)  # no NaN/inf leaks into codings that do not learn

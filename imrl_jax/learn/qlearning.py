@@ -73,13 +73,8 @@ def smdp_target_closed(rewards, gamma: float, next_q, terminated=False, next_mas
     return ret + jnp.where(terminated, 0.0, gamma**k * boot)
 
 
-def _uniform_among(key: jax.Array, mask: jax.Array) -> jax.Array:
-    """Index drawn uniformly among the True entries of mask (n,); 0 if there are none."""
-    return _uniform_among_u(jax.random.uniform(key, mask.shape), mask)
-
-
 def _uniform_among_u(u: jax.Array, mask: jax.Array) -> jax.Array:
-    """As `_uniform_among`, from n given uniform variates u (n,)."""
+    """Index drawn uniformly among the True entries of mask (n,) by the uniform variates u (n,); 0 if none."""
     return ops.argmax(jnp.where(mask, u, -1.0))
 
 
