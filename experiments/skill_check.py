@@ -4,6 +4,13 @@ cluster or a step cap, and report how long that took and whether it reached the 
 
     python experiments/skill_check.py results/development/<run>/snapshot_150000.npz [--seeds 0 1 2] [--trials 20]
 
+With `--practice N` each skill instead runs N times in a row from rest *while learning* by the developmental rule
+(one-step Q-learning on the pseudo-reward, lr 1; `--option-gamma` sets its discount, default the paper's 0.99), and
+the success share and median steps are printed per sixth of the executions: does practice from rest make the skill
+better or worse?
+
+    python experiments/skill_check.py <snapshot> --seeds 0 1 2 --practice 30 [--option-gamma 0.999]
+
 A diagnostic for the task phase (docs/tasks.md): a skill that does not leave its valley from rest cannot help a task
 that starts there.
 """
@@ -22,24 +29,44 @@ from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, options, qlearning
 
 
-def run_skill(env, params, table, option_cmac, w, option, position, key, max_steps: int, epsilon: float):
-    """One execution of skill `option` from rest at `position`: (steps, outcome code)."""
+def run_skill(env, params, table, option_cmac, w, option, position, key, max_steps: int, epsilon: float,
+              learn: bool = False, gamma: float = 0.99, option_config: options.OptionConfig | None = None):
+    """One execution of skill `option` from rest at `position`: (steps, outcome code, weights).
+
+    `option_cmac` / `w` hold this skill's coding alone (coding 0; `option` indexes the table). With `learn` the
+    skill updates its values on the way by the developmental rule (pseudo-reward of `option_config`, lr 1)."""
+    oc = option_config or options.OptionConfig()
     src = table.option_src[option]
     st = env.reset(key, params)[1].replace(position=position, velocity=jnp.zeros(2, jnp.float32))
     s = scale(jnp.concatenate([st.position, st.velocity]), env.bounds)
 
     def body(c):
-        st, s, t, _, _, k = c
+        st, s, t, _, _, k, w = c
         k, k1 = jax.random.split(k)
-        a = qlearning.epsilon_greedy(k1, cmac.q_values(option_cmac, w, s, option), epsilon)
+        a = qlearning.epsilon_greedy(k1, cmac.q_values(option_cmac, w, s, 0), epsilon)
         obs, st, *_ = env.step(k1, st, a, params)
-        s = scale(obs, env.bounds)
-        cl = options.nearest_cluster(table, s)
-        return st, s, t + 1, cl != src, options.outcome_in_cluster(table, option, cl), k
+        s2 = scale(obs, env.bounds)
+        cl = options.nearest_cluster(table, s2)
+        out, ended = options.outcome_in_cluster(table, option, cl), cl != src
+        if learn:
+            r = options.pseudo_reward(out, oc.step_reward, oc.failure_reward)
+            y = qlearning.one_step_target(r, cmac.q_values(option_cmac, w, s2, 0), ended, gamma)
+            w = cmac.update(option_cmac, w, s, a, y, 1.0, 0)
+        return st, s2, t + 1, ended, out, k, w
 
-    init = (st, s, jnp.int32(0), jnp.asarray(False), jnp.int32(options.RUNNING), key)
-    _, _, t, _, out, _ = jax.lax.while_loop(lambda c: (~c[3]) & (c[2] < max_steps), body, init)
-    return t, out
+    init = (st, s, jnp.int32(0), jnp.asarray(False), jnp.int32(options.RUNNING), key, w)
+    _, _, t, _, out, _, w = jax.lax.while_loop(lambda c: (~c[3]) & (c[2] < max_steps), body, init)
+    return t, out, w
+
+
+def practise(env, params, table, option_cmac, w, option, positions, keys, max_steps, epsilon, gamma, oc):
+    """Executions from rest at `positions` (N, 2) one after the other, learning throughout: (steps, outcomes) (N,)."""
+
+    def one(w, x):
+        t, out, w = run_skill(env, params, table, option_cmac, w, option, *x, max_steps, epsilon, True, gamma, oc)
+        return w, (t, out)
+
+    return jax.lax.scan(one, w, (positions, keys))[1]
 
 
 def main(argv=None):
@@ -49,20 +76,33 @@ def main(argv=None):
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--max-steps", type=int, default=3_000)
     ap.add_argument("--epsilon", type=float, default=0.01)
+    ap.add_argument("--practice", type=int, default=0, help="executions per skill while learning (0: no learning)")
+    ap.add_argument("--option-gamma", type=float, default=None, help="discount while practising (default 0.99)")
     args = ap.parse_args(argv)
-    if args.trials < 1 or args.max_steps < 1:
-        ap.error("--trials and --max-steps must be positive")
+    if args.trials < 1 or args.max_steps < 1 or args.practice < 0:
+        ap.error("--trials and --max-steps must be positive, --practice >= 0")
+    if args.option_gamma is not None and not 0.0 <= args.option_gamma <= 1.0:
+        ap.error(f"--option-gamma must lie in [0, 1], got {args.option_gamma}")
     snap = T.read_snapshot(args.snapshot)
     cfg = T.TaskConfig()
     env = MultiValley(cfg.n_valleys)
     params = env.default_params
     low, high = env.bounds
     rng = np.random.default_rng(0)
+    gamma = cfg.qlearning.gamma if args.option_gamma is None else args.option_gamma
+
+    def one_cmac(off, w, o):  # skill o's coding alone: the loops then carry one coding's weights, not all
+        return cmac.CMACParams(off[o][None], cfg.options.resolutions, cfg.options.n_tilings), w[o][None]
+
     batch = jax.jit(jax.vmap(
         lambda table, off, w, o, pos, key: run_skill(
-            env, params, table, cmac.CMACParams(off, cfg.options.resolutions, cfg.options.n_tilings), w, o, pos,
-            key, args.max_steps, args.epsilon),
+            env, params, table, *one_cmac(off, w, o), o, pos, key, args.max_steps, args.epsilon)[:2],
         in_axes=(None, None, None, None, 0, 0)))
+    train = jax.jit(lambda table, off, w, o, pos, keys: practise(
+        env, params, table, *one_cmac(off, w, o), o, pos, keys, args.max_steps, args.epsilon, gamma, cfg.options))
+    n = args.practice or args.trials
+    blocks = [(b, min(b + max(n // 6, 1), n)) for b in range(0, n, max(n // 6, 1))]
+    practised = []  # per skill: success per block
     tally = []  # per skill: (between two valleys, success rate, share not out of the source valley)
     for seed in args.seeds:
         sk = T.stack_skills([T.skills_from_snapshot(snap, seed, cfg)])
@@ -78,14 +118,27 @@ def main(argv=None):
                 continue
             src, dst = int(table.option_src[o]), int(table.option_dst[o])
             centre = np.asarray(env.valley_centre(valley_of[src]))
-            pos = jnp.asarray(centre + rng.uniform(-0.3, 0.3, (args.trials, 2)), jnp.float32)
-            keys = jax.random.split(jax.random.PRNGKey(int(o)), args.trials)
+            pos = jnp.asarray(centre + rng.uniform(-0.3, 0.3, (n, 2)), jnp.float32)
+            keys = jax.random.split(jax.random.PRNGKey(int(o)), n)
+            if args.practice:
+                t, out = (np.asarray(x) for x in train(table, sk.option_offsets[0], sk.option_w[0], int(o), pos,
+                                                       keys))
+                succ = [np.mean(out[a:b] == options.SUCCESS) for a, b in blocks]
+                print(f"  skill {o:2d} valley {valley_of[src]} -> {valley_of[dst]}, practised: success / median "
+                      "steps per block " + "  ".join(f"{x:.2f}/{np.median(t[a:b]):.0f}"
+                                                      for x, (a, b) in zip(succ, blocks, strict=True)), flush=True)
+                if valley_of[src] != valley_of[dst]:
+                    practised.append(succ)
+                continue
             t, out = (np.asarray(x) for x in batch(table, sk.option_offsets[0], sk.option_w[0], int(o), pos, keys))
             print(f"  skill {o:2d} valley {valley_of[src]} -> {valley_of[dst]}: median {np.median(t):5.0f} steps, "
                   f"success {np.mean(out == options.SUCCESS):.2f}, failure {np.mean(out == options.FAILURE):.2f}, "
                   f"not out after {args.max_steps}: {np.mean(t >= args.max_steps):.2f}", flush=True)
             tally.append((valley_of[src] != valley_of[dst], np.mean(out == options.SUCCESS),
                           np.mean(t >= args.max_steps)))
+    if practised:
+        print(f"practice (gamma {gamma}): mean success per block over {len(practised)} skills between two valleys: "
+              + " ".join(f"{x:.2f}" for x in np.mean(practised, axis=0)))
     if tally:
         between, succ, stuck = (np.asarray(x) for x in zip(*tally, strict=True))
         print(f"summary: {len(tally)} skills ({between.sum()} between two valleys); success >= 0.75: "

@@ -123,6 +123,9 @@ def test_bad_config_errors():
     with pytest.raises(TypeError, match="total_steps"):
         with_overrides(TINY, ["total_steps=many"])
     assert with_overrides(TINY, ["options.init_value=0"]).options.init_value == 0.0
+    assert with_overrides(TINY, ["options.gamma=0.999"]).options.gamma == 0.999
+    with pytest.raises(ValueError, match="options.gamma"):
+        with_overrides(TINY, ["options.gamma=1.5"])
     with pytest.raises((ValueError, RuntimeError), match="capacity"):
         run_development(dataclasses.replace(TINY, capacity_nodes=16, snapshot_steps=()), seeds=[0, 1],
                         progress=False)

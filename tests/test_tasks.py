@@ -183,6 +183,40 @@ def test_a_skill_chosen_in_valley_0_starts_in_valley_0():
         assert len(set(chosen.tolist())) == 2  # both skills leaving the valley get picked (ties are random)
 
 
+def test_a_running_skill_learns_with_its_own_discount():
+    """The skill's one-step target is −1 + γ_o max Q(s', ·) with γ_o = options.gamma (None: the shared γ)."""
+    from imrl_jax.learn import options
+
+    snap = handmade_snapshot(1)
+    # Distinct values per tile so that max Q(s', ·) and the update are informative.
+    snap["option_w"] = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), snap["option_w"].shape,
+                                                     minval=-20.0, maxval=-1.0))
+    for g in (None, 0.5):
+        cfg = dataclasses.replace(SMALL, options=dataclasses.replace(SMALL.options, gamma=g))
+        one = jax.tree.map(lambda x: x[0], T.stack_skills([T.skills_from_snapshot(snap, 0, cfg)]))
+        agent = T.TaskAgent(cfg, int(one.option_w.shape[0]))
+        st = agent.init(jax.random.PRNGKey(1), one)
+        env_state = st.env_state.replace(position=ENV.valley_centre(0), velocity=jnp.zeros(2))
+        s = scale(ENV.get_obs(env_state), ENV.bounds)
+        st = st.replace(env_state=env_state, s=s, cluster=options.nearest_cluster(one.table, s))
+        new = agent.agent_step(st, one)
+        o = int(new.choice)
+        assert 0 < o < agent.n_options  # a skill of valley 0 runs (primitives are not offered there)
+        ocm = cmac.CMACParams(one.option_offsets, cfg.options.resolutions, cfg.options.n_tilings)
+        q_old, q_new = (np.asarray(cmac.q_values(ocm, w, s, o)) for w in (one.option_w, new.option_w))
+        changed = np.flatnonzero(~np.isclose(q_old, q_new, rtol=0, atol=1e-4))
+        assert len(changed) == 1  # only Q(s, a) of the action taken moves
+        a = int(changed[0])
+        obs, *_ = ENV.step(jax.random.PRNGKey(0), env_state, jnp.int32(a), cfg.env)
+        s2 = scale(obs, ENV.bounds)
+        assert int(options.nearest_cluster(one.table, s2)) == 0  # still running: no termination, r = −1
+        gamma_o = cfg.qlearning.gamma if g is None else g
+        y = -1.0 + gamma_o * float(np.max(np.asarray(cmac.q_values(ocm, one.option_w, s2, o))))
+        assert q_new[a] == pytest.approx(y, rel=1e-5)
+    with pytest.raises(ValueError, match="options.gamma"):
+        dataclasses.replace(SMALL, options=dataclasses.replace(SMALL.options, gamma=1.5))
+
+
 @pytest.fixture(scope="module")
 def two_lanes():
     return T.run_tasks(SMALL, handmade_snapshot(2), seeds=[0, 1], progress=False)

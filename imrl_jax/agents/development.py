@@ -114,6 +114,7 @@ class DevelopmentConfig:
             raise ValueError(f"window={self.window} must divide chunk_steps={self.chunk_steps}")
         if self.capacity_options < 2:
             raise ValueError("capacity_options must be >= 2 (slot 0 is the exploration option)")
+        options.discount(self.options, self.qlearning.gamma)  # raises on a bad options.gamma
 
     @property
     def motivation_config(self):
@@ -241,11 +242,11 @@ class DevelopmentAgent:
         if c.options.intra_option:
             learners = options.skill_learners(table, st.cluster, option, True)
             option_w = options.skill_update(st.option_cmac, st.option_w, table, st.s, action, s_next, cluster_next,
-                                            learners, c.options, q.gamma, q.lr)
+                                            learners, c.options, options.discount(c.options, q.gamma), q.lr)
         else:
             r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
             q_opt_next = cmac.q_values(st.option_cmac, st.option_w, s_next, option)
-            y_o = qlearning.one_step_target(r_o, q_opt_next, ended, q.gamma)
+            y_o = qlearning.one_step_target(r_o, q_opt_next, ended, options.discount(c.options, q.gamma))
             option_w = cmac.update(
                 st.option_cmac, st.option_w, st.s, action, y_o, jnp.where(is_skill, q.lr, 0.0), option
             )

@@ -104,6 +104,8 @@ def _check_common(c, name: str) -> None:
     q = c.qlearning
     if not (0.0 <= q.epsilon <= 1.0 and 0.0 <= q.gamma <= 1.0 and q.lr >= 0.0):
         raise ValueError(f"{name}.qlearning needs 0 <= epsilon, gamma <= 1 and lr >= 0, got {q}")
+    if hasattr(c, "options"):
+        options.discount(c.options, q.gamma)  # raises on a bad options.gamma
 
 
 def step_cap(c) -> int:
@@ -430,11 +432,11 @@ class TaskAgent:
             # Every skill that may start in s learns from this transition, whichever choice acted.
             learners = options.skill_learners(table, st.cluster, opt, True)
             option_w = options.skill_update(opt_cmac, st.option_w, table, st.s, action, s_next, cluster_next,
-                                            learners, c.options, q.gamma, q.lr)
+                                            learners, c.options, options.discount(c.options, q.gamma), q.lr)
         else:
             r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
             q_next = cmac.q_values(opt_cmac, st.option_w, s_next, opt)
-            y_o = qlearning.one_step_target(r_o, q_next, skill_ended, q.gamma)
+            y_o = qlearning.one_step_target(r_o, q_next, skill_ended, options.discount(c.options, q.gamma))
             lr_o = jnp.where(is_skill & c.learn_options, q.lr, 0.0)
             option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
 

@@ -45,6 +45,11 @@ class OptionConfig:
     # True = intra-option Q-learning (Sutton, Precup & Singh 1999): every skill whose initiation set holds s learns
     # from each transition (s, a, s'), whoever chose a (docs/tasks.md gives the evidence).
     intra_option: bool = struct.field(pytree_node=False, default=False)
+    # [D] None = the shared discount of the Q-learning config (the paper's γ = 0.99 for every policy, §4.1.2).
+    # A float gives the skills a discount of their own: with γ = 0.99 and the −1 / −1000 pseudo-reward, never
+    # leaving the source valley is worth −100, about as much as a success from rest (~−87 at 200 steps) and more
+    # than any attempt with a 10 % risk of failure, so skills practised from rest learn to stay (docs/tasks.md).
+    gamma: float | None = struct.field(pytree_node=False, default=None)
 
 
 @struct.dataclass
@@ -136,6 +141,14 @@ def terminates_in_cluster_u(table: SkillTable, o, cluster, u: jax.Array, beta: f
 def terminates(table: SkillTable, o, s_next: jax.Array, key: jax.Array, beta: float = 0.05) -> jax.Array:
     """Does option o end after the step to s_next (d,)? () bool (see `terminates_in_cluster`)."""
     return terminates_in_cluster(table, o, nearest_cluster(table, s_next), key, beta)
+
+
+def discount(config: OptionConfig, gamma: float) -> float:
+    """The skills' discount: `config.gamma`, or the shared `gamma` when that is None."""
+    g = gamma if config.gamma is None else config.gamma
+    if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 <= g <= 1.0:
+        raise ValueError(f"options.gamma must be None or a number in [0, 1], got {config.gamma!r}")
+    return float(g)
 
 
 def pseudo_reward(outcome_code, step_reward: float = -1.0, failure_reward: float = -1000.0) -> jax.Array:
