@@ -3,6 +3,7 @@ graph work (IFIGE per chunk, OGAHC per discovery) and the compile time, for each
 
     python experiments/bench_development.py                         # 10 seeds x 30 000 steps, both motivations
     python experiments/bench_development.py --seeds 10 100 --steps 20000 --motivations novelty
+    python experiments/bench_development.py --single-thread     # one XLA intra-op thread (imrl_jax.runtime)
 
 Prints one line per (motivation, seeds): steps/s of the chunks (first chunk excluded: it compiles), IFIGE and
 OGAHC seconds and transitions/s, and the whole wall time.
@@ -17,6 +18,7 @@ import os
 import jax
 
 from imrl_jax.agents.development import DevelopmentConfig, run_development
+from imrl_jax.runtime import single_threaded_xla
 
 
 def main(argv=None):
@@ -25,7 +27,10 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=30_000, help="developmental steps per run (multiple of 5 000)")
     ap.add_argument("--motivations", nargs="+", default=["novelty", "prediction_error"],
                     choices=["novelty", "prediction_error"])
+    ap.add_argument("--single-thread", action="store_true", help="one XLA intra-op thread (imrl_jax.runtime)")
     args = ap.parse_args(argv)
+    if args.single_thread:
+        single_threaded_xla()
     print(f"jax {jax.__version__}, devices {jax.devices()}, cpu count {os.cpu_count()}")
     header = (f"{'motivation':>17} {'seeds':>5} {'chunk steps/s':>13} {'compile s':>9} {'IFIGE s':>8} "
               f"{'IFIGE tr/s':>10} {'OGAHC s':>8} {'total s':>8} {'nodes':>6} {'skills':>6}")

@@ -1,10 +1,14 @@
 """Benchmark IFIGE and FIGE on uniform random exploration of the 2D multi-valley (scaled states).
 
 Prints: IFIGE transitions/s per seed at about 50, 200 and 800 nodes; the time of a 150 000-step graph and node
-counts after 50 000 and 150 000 steps (ζ = 0.3); the vmapped throughput over several seeds; FIGE on 50 000
+counts after 50 000 and 150 000 steps (ζ = 0.3); two graphs updated side by side in two threads (as the
+development agent runs its per-seed graphs); the vmapped throughput over several seeds; FIGE on 50 000
 transitions with 300 nodes and 30 iterations.
 
-    .venv/bin/python experiments/bench_graph.py [--quick]
+    .venv/bin/python experiments/bench_graph.py [--quick] [--single-thread]
+
+`--single-thread` creates JAX's CPU backend with one intra-op thread (`imrl_jax.runtime.single_threaded_xla`):
+about twice as fast for one graph on this 2-core CPU, slower for two graphs side by side.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from fig4_graphs import random_exploration  # noqa: E402
 
 from imrl_jax.graph.fige import fige  # noqa: E402
 from imrl_jax.graph.ifige import IFIGE, ifige_update_batch, init_state  # noqa: E402
+from imrl_jax.runtime import single_threaded_xla  # noqa: E402
 
 
 def throughput_at(data, target: int, zeta: float, n_timed: int, n_grow: int):
@@ -51,9 +56,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--parts", nargs="+", default=["throughput", "run", "vmap", "fige"],
-                    choices=["throughput", "run", "vmap", "fige"], help="which measurements to make")
+    ap.add_argument("--parts", nargs="+", default=["throughput", "run", "side", "vmap", "fige"],
+                    choices=["throughput", "run", "side", "vmap", "fige"], help="which measurements to make")
+    ap.add_argument("--single-thread", action="store_true", help="one XLA intra-op thread (see the docstring)")
     args = ap.parse_args(argv)
+    if args.single_thread:
+        single_threaded_xla()
     q = args.quick
     n_long = 20_000 if q else 150_000
     print(f"jax {jax.__version__}, devices {jax.devices()}, cpu count {os.cpu_count()}")
@@ -67,6 +75,8 @@ def main(argv=None):
         bench_throughput(data, q)
     if "run" in parts:
         bench_run(data, n_long)
+    if "side" in parts:
+        bench_side_by_side(q)
     if "vmap" in parts:
         bench_vmap(q)
     if "fige" in parts:
@@ -108,6 +118,40 @@ def bench_run(data, n_long):
     t1 = time.perf_counter()
     tg = g2.transition_graph()
     print(f"  transition_graph(): {time.perf_counter() - t1:.2f} s ({tg.n_nodes} nodes, {tg.counts.nnz} edges)")
+
+
+def bench_side_by_side(q):
+    """Two graphs of ~200 nodes (two exploration streams), updated one after the other and at once in two threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n_grow, n_timed = (6_000, 1_000) if q else (16_000, 5_000)
+    streams = [random_exploration(n_grow + n_timed, 100 + k)[:3] for k in range(2)]
+    graphs = []
+    for s, a, sn in streams:
+        g = IFIGE(4, start_state=s[0])
+        g.update(s[:n_grow], a[:n_grow], sn[:n_grow])
+        graphs.append(g)
+    seg = slice(n_grow, n_grow + n_timed)
+    for g, (s, a, sn) in zip(graphs, streams, strict=True):  # compile this bucket outside the timing
+        IFIGE.from_arrays(g.to_arrays()).update(s[seg], a[seg], sn[seg])
+
+    def run(k):
+        g = IFIGE.from_arrays(graphs[k].to_arrays())
+        s, a, sn = streams[k]
+        g.update(s[seg], a[seg], sn[seg])
+
+    t0 = time.perf_counter()
+    run(0)
+    run(1)
+    one_by_one = time.perf_counter() - t0
+    with ThreadPoolExecutor(2) as ex:
+        t0 = time.perf_counter()
+        list(ex.map(run, range(2)))
+        side = time.perf_counter() - t0
+    print(f"\nIFIGE, two graphs ({graphs[0].n_nodes} and {graphs[1].n_nodes} nodes), {n_timed} transitions each")
+    print(f"  one after the other: {n_timed / (one_by_one / 2):,.0f} transitions/s per graph")
+    print(f"  side by side in two threads: {2 * n_timed / side:,.0f} transitions/s in all, "
+          f"{n_timed / side:,.0f} per graph")
 
 
 def bench_vmap(q):
