@@ -1,6 +1,7 @@
 """Speed and memory of the learning core (issue LEARN): prints its figures.
 
     .venv/bin/python experiments/bench_learn.py [--quick] [--seeds 16] [--steps 2000] [--cpu-devices 1]
+        [--single-thread]
 
 Per-step cost, inside `lax.scan` under `jit(vmap)` over seeds, of
   - novelty reward + insert at capacity 2 500 in 4-D (memory full, so every insert runs the eviction rule; also
@@ -26,6 +27,7 @@ def parse():
     ap.add_argument("--steps", type=int, default=2000, help="scan length per timed call")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cpu-devices", type=int, default=1, help="shard the seed axis over this many CPU devices")
+    ap.add_argument("--single-thread", action="store_true", help="one XLA intra-op thread (imrl_jax.runtime)")
     return ap.parse_args()
 
 
@@ -35,6 +37,10 @@ import jax  # noqa: E402
 
 if ARGS.cpu_devices > 1:
     jax.config.update("jax_num_cpu_devices", ARGS.cpu_devices)
+if ARGS.single_thread:
+    from imrl_jax.runtime import single_threaded_xla
+
+    single_threaded_xla()
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
