@@ -30,11 +30,12 @@ from imrl_jax.learn import cmac, options, qlearning
 
 
 def run_skill(env, params, table, option_cmac, w, option, position, key, max_steps: int, epsilon: float,
-              learn: bool = False, gamma: float = 0.99, option_config: options.OptionConfig | None = None):
+              learn: bool = False, gamma: float = 0.99, option_config: options.OptionConfig | None = None,
+              lr: float = 1.0):
     """One execution of skill `option` from rest at `position`: (steps, outcome code, weights).
 
     `option_cmac` / `w` hold this skill's coding alone (coding 0; `option` indexes the table). With `learn` the
-    skill updates its values on the way by the developmental rule (pseudo-reward of `option_config`, lr 1)."""
+    skill updates its values on the way by the developmental rule (pseudo-reward of `option_config`, rate lr)."""
     oc = option_config or options.OptionConfig()
     src = table.option_src[option]
     st = env.reset(key, params)[1].replace(position=position, velocity=jnp.zeros(2, jnp.float32))
@@ -51,7 +52,7 @@ def run_skill(env, params, table, option_cmac, w, option, position, key, max_ste
         if learn:
             r = options.pseudo_reward(out, oc.step_reward, oc.failure_reward)
             y = qlearning.one_step_target(r, cmac.q_values(option_cmac, w, s2, 0), ended, gamma)
-            w = cmac.update(option_cmac, w, s, a, y, 1.0, 0)
+            w = cmac.update(option_cmac, w, s, a, y, lr, 0)
         return st, s2, t + 1, ended, out, k, w
 
     init = (st, s, jnp.int32(0), jnp.asarray(False), jnp.int32(options.RUNNING), key, w)
@@ -59,11 +60,12 @@ def run_skill(env, params, table, option_cmac, w, option, position, key, max_ste
     return t, out, w
 
 
-def practise(env, params, table, option_cmac, w, option, positions, keys, max_steps, epsilon, gamma, oc):
+def practise(env, params, table, option_cmac, w, option, positions, keys, max_steps, epsilon, gamma, oc, lr):
     """Executions from rest at `positions` (N, 2) one after the other, learning throughout: (steps, outcomes) (N,)."""
 
     def one(w, x):
-        t, out, w = run_skill(env, params, table, option_cmac, w, option, *x, max_steps, epsilon, True, gamma, oc)
+        t, out, w = run_skill(env, params, table, option_cmac, w, option, *x, max_steps, epsilon, True, gamma, oc,
+                             lr)
         return w, (t, out)
 
     return jax.lax.scan(one, w, (positions, keys))[1]
@@ -99,7 +101,8 @@ def main(argv=None):
             env, params, table, *one_cmac(off, w, o), o, pos, key, args.max_steps, args.epsilon)[:2],
         in_axes=(None, None, None, None, 0, 0)))
     train = jax.jit(lambda table, off, w, o, pos, keys: practise(
-        env, params, table, *one_cmac(off, w, o), o, pos, keys, args.max_steps, args.epsilon, gamma, cfg.options))
+        env, params, table, *one_cmac(off, w, o), o, pos, keys, args.max_steps, args.epsilon, gamma, cfg.options,
+        cfg.qlearning.lr))
     n = args.practice or args.trials
     blocks = [(b, min(b + max(n // 6, 1), n)) for b in range(0, n, max(n // 6, 1))]
     practised = []  # per skill: success per block

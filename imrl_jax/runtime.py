@@ -3,10 +3,11 @@
 `single_threaded_xla()` makes XLA's CPU backend run each computation on one thread. XLA splits larger loops across
 its intra-op threads ("outer_dimension_partitions" in the compiled HLO); for IFIGE's loop of small
 (n_v × C) operations the hand-offs cost more than they save. Measured on this project's 2-core CPU (2026-12-15,
-200-node graph, 10 000 transitions): one graph 15 200 transitions/s with the default pool, 28 000–30 800 with
-one thread; two graphs in two Python threads 52 700 in all with the default pool, 30 700 with one thread (the
-two calls then queue for it). So use it for one graph at a time (`bench_graph.py
---single-thread`); the development agent, which runs a graph per seed in a thread pool, keeps the default.
+200-node graph, 10 000 transitions, the jitted `ifige_update` alone): one graph 15 200 transitions/s with the
+default pool, 28 000–30 800 with one thread; two graphs in two Python threads 52 700 in all with the default pool,
+30 700 with one thread (the two calls then queue for it). Through the `IFIGE` host object the gains are smaller
+(docs/graph.md). So use it for one graph at a time (`bench_graph.py --single-thread`); the development agent, which
+runs a graph per seed in a thread pool, keeps the default.
 """
 
 from __future__ import annotations
