@@ -13,6 +13,7 @@ beside the measured numbers.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from imrl_jax.agents.development import DevelopmentConfig, run_or_load
 from imrl_jax.agents.flat import FlatConfig, run_flat
 from imrl_jax.analysis import results as results_io
 from imrl_jax.analysis.results import mean_sem, write_json
-from imrl_jax.config import with_overrides
+from imrl_jax.config import to_dict, with_overrides
 from imrl_jax.envs.multivalley import EnvParams
 
 MOTIVATIONS = ("novelty", "prediction_error")
@@ -51,9 +52,34 @@ def smooth(x: np.ndarray, width: int) -> np.ndarray:
         return np.where(k > 0, s / np.maximum(k, 1), np.nan)
 
 
-def cached(folder: Path, run):
+def _flat_keys(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat_keys(v, prefix + k + "."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def load_same_config(folder: Path, config) -> T.TaskResults:
+    """Finished results from `folder`, refusing results of another config (they would mix into the figure
+    silently). The development snapshot a skill run started from is not part of its config: a new --dev-set needs
+    a new --out."""
+    stored = results_io.read_json(folder / results_io.CONFIG_FILE)["config"]
+    want = json.loads(json.dumps(to_dict(config), default=str))
+    if stored != want:
+        a, b = _flat_keys(stored), _flat_keys(want)
+        diff = sorted(k for k in set(a) | set(b) if a.get(k, "<missing>") != b.get(k, "<missing>"))
+        raise SystemExit(f"{folder} holds results of another config (differs in {', '.join(diff)}); "
+                         "choose another --out or delete that folder")
+    return T.load_task_results(folder)
+
+
+def cached(folder: Path, run, config):
+    """The finished results in `folder` if they were made with `config` (`load_same_config`), else run and save."""
     if results_io.is_finished(folder):
-        return T.load_task_results(folder), True
+        return load_same_config(folder, config), True
     res = run()
     res.save(folder)
     return res, False
@@ -75,6 +101,8 @@ def main(argv=None):
                     help="override a DevelopmentConfig value (dotted, repeatable), e.g. --dev-set options.init_value=0")
     ap.add_argument("--task-set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a TaskConfig value (dotted, repeatable), e.g. --task-set options.intra_option=true")
+    ap.add_argument("--flat-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a FlatConfig value (dotted, repeatable), e.g. --flat-set qlearning.gamma=0.999")
     ap.add_argument("--runs", default="results/development", help="where development runs are cached")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 seeds, 30 episodes, 10 000 dev steps")
     ap.add_argument("--bench", type=int, default=0, metavar="STEPS",
@@ -89,6 +117,7 @@ def main(argv=None):
     try:  # refuse bad overrides before any work
         with_overrides(DevelopmentConfig(), args.dev_set)
         with_overrides(T.TaskConfig(), args.task_set)
+        with_overrides(FlatConfig(), args.flat_set)
     except (TypeError, ValueError) as e:
         ap.error(str(e))
     for d in args.dev_steps:
@@ -128,7 +157,7 @@ def main(argv=None):
     todo = [k for k in keys if not results_io.is_finished(out / labels[k])]
     for k in keys:
         if k not in todo:
-            results[labels[k]] = T.load_task_results(out / labels[k])
+            results[labels[k]] = load_same_config(out / labels[k], tcfg)
     groups = [todo] if args.batch == "all" and todo else [[k] for k in todo]
     for group in groups:
         runs = T.run_tasks_batch(tcfg, [(snapshots[k], seeds, seeds) for k in group], [labels[k] for k in group])
@@ -139,8 +168,8 @@ def main(argv=None):
 
     if not args.no_flat:
         t0 = time.perf_counter()
-        results["flat"], _ = cached(out / "flat", lambda: run_flat(FlatConfig(n_episodes=args.episodes, env=env),
-                                                                   seeds))
+        fcfg = with_overrides(FlatConfig(n_episodes=args.episodes, env=env), args.flat_set)
+        results["flat"], _ = cached(out / "flat", lambda: run_flat(fcfg, seeds), fcfg)
         timings["flat_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
