@@ -135,18 +135,19 @@ def bench_side_by_side(q):
     for g, (s, a, sn) in zip(graphs, streams, strict=True):  # compile this bucket outside the timing
         IFIGE.from_arrays(g.to_arrays()).update(s[seg], a[seg], sn[seg])
 
-    def run(k):
-        g = IFIGE.from_arrays(graphs[k].to_arrays())
+    def run(g, k):
         s, a, sn = streams[k]
         g.update(s[seg], a[seg], sn[seg])
 
+    copies = [IFIGE.from_arrays(g.to_arrays()) for g in graphs]  # fresh copies, made outside the timing
     t0 = time.perf_counter()
-    run(0)
-    run(1)
+    run(copies[0], 0)
+    run(copies[1], 1)
     one_by_one = time.perf_counter() - t0
+    copies = [IFIGE.from_arrays(g.to_arrays()) for g in graphs]
     with ThreadPoolExecutor(2) as ex:
         t0 = time.perf_counter()
-        list(ex.map(run, range(2)))
+        list(ex.map(run, copies, range(2)))
         side = time.perf_counter() - t0
     print(f"\nIFIGE, two graphs ({graphs[0].n_nodes} and {graphs[1].n_nodes} nodes), {n_timed} transitions each")
     print(f"  one after the other: {n_timed / (one_by_one / 2):,.0f} transitions/s per graph")
