@@ -45,3 +45,13 @@ def argmin(x: jax.Array, axis: int | None = None) -> jax.Array:
 def argmax(x: jax.Array, axis: int | None = None) -> jax.Array:
     """Index of the largest entry along `axis` (int32; None: of the flattened array), as jnp.argmax."""
     return _arg(x, axis, jnp.max, jnp.argmax)
+
+
+def sq_dist(points: jax.Array, x: jax.Array) -> jax.Array:
+    """Squared Euclidean distances (...) from feature-major points (d, ...) to one point x (d,).
+
+    Written as d elementwise terms summed in feature order, not `jnp.sum(..., axis=0)`: XLA's CPU backend fuses
+    these (and a gather of the points) into one loop, where the reduction over the short leading axis went to a
+    separate, slower kernel (measured ~2x on the novelty memory's observe). The fixed order also makes a cached
+    distance and a recomputed one agree exactly (IFIGE relies on that)."""
+    return sum((points[k] - x[k]) ** 2 for k in range(points.shape[0]))

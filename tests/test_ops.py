@@ -32,3 +32,11 @@ def test_vmap_and_scalar_result():
     x = jnp.asarray(np.random.default_rng(1).random((6, 50)), jnp.float32)
     np.testing.assert_array_equal(np.asarray(jax.vmap(lambda r: ops.argmin(r))(x)), np.argmin(np.asarray(x), axis=1))
     assert ops.argmin(x[0]).shape == () and ops.argmin(x[0]).dtype == jnp.int32
+
+
+def test_sq_dist_matches_numpy_for_feature_major_points():
+    rng = np.random.default_rng(3)
+    pts = rng.random((4, 7, 5)).astype(np.float32)  # (d, ...) feature-major
+    x = rng.random(4).astype(np.float32)
+    want = ((pts - x[:, None, None]) ** 2).sum(axis=0)
+    np.testing.assert_allclose(np.asarray(ops.sq_dist(jnp.asarray(pts), jnp.asarray(x))), want, rtol=1e-6)

@@ -140,11 +140,6 @@ def _d2_nodes(points, nodes, valid):
     return jnp.where(valid, d2, jnp.inf)
 
 
-def _d2_point(points, x):
-    """Squared distances (...) from feature-major points (d, ...) to one point x (d,)."""
-    return sum((points[k] - x[k]) ** 2 for k in range(points.shape[0]))
-
-
 def _masked_mean(x, mask):
     """Mean of feature-major x (d, m) over columns where mask (m,); returns (mean (d,), count)."""
     n = jnp.sum(mask)
@@ -214,7 +209,7 @@ def _settle(st: IFIGEState, x, active) -> IFIGEState:
     out = active & (row_t >= 0) & (nn_row != x)
 
     # IN: exemplars of other nodes that x is now nearer to than their own node.
-    d2_x = _d2_point(st.ex_s, st.nodes[:, x])  # (C, m)
+    d2_x = ops.sq_dist(st.ex_s, st.nodes[:, x])  # (C, m)
     owner = jnp.arange(c)[:, None]
     closer = (d2_x < st.ex_d2) | ((d2_x == st.ex_d2) & (x < owner))
     incoming = active & (st.ex_time >= 0) & closer & (owner != x)
@@ -284,7 +279,7 @@ def _kmeans2(points, mask, c1, c2):
 
     def step(_, centres):
         c1, c2 = centres
-        g1 = _d2_point(points, c1) <= _d2_point(points, c2)
+        g1 = ops.sq_dist(points, c1) <= ops.sq_dist(points, c2)
         m1, n1 = _masked_mean(points, mask & g1)
         m2, n2 = _masked_mean(points, mask & ~g1)
         return jnp.where(n1 > 0, m1, c1), jnp.where(n2 > 0, m2, c2)
@@ -321,7 +316,7 @@ def _do_split(st: IFIGEState, v, s_v, mask, i, j) -> IFIGEState:
     w = st.n_nodes
     st = st.replace(nodes=st.nodes.at[:, w].set(c2), valid=st.valid.at[w].set(True), n_nodes=st.n_nodes + 1)
     st = _settle(st, w, jnp.asarray(True))
-    st = st.replace(nodes=st.nodes.at[:, v].set(c1), ex_d2=st.ex_d2.at[v].set(_d2_point(st.ex_s[:, v], c1)))
+    st = st.replace(nodes=st.nodes.at[:, v].set(c1), ex_d2=st.ex_d2.at[v].set(ops.sq_dist(st.ex_s[:, v], c1)))
     return _settle(st, v, jnp.asarray(True))
 
 
@@ -347,7 +342,7 @@ def _transition(st: IFIGEState, s, a, sn, alpha, zeta) -> IFIGEState:
     )
     f_g = jnp.where((n_out > 0) | (n_in > 0), target_g - vpos, 0.0)
     new_v = vpos + alpha * 0.5 * (f_s + f_g)
-    st = st.replace(nodes=st.nodes.at[:, v].set(new_v), ex_d2=st.ex_d2.at[v].set(_d2_point(S, new_v)))
+    st = st.replace(nodes=st.nodes.at[:, v].set(new_v), ex_d2=st.ex_d2.at[v].set(ops.sq_dist(S, new_v)))
 
     st = _settle(st, v, jnp.asarray(True))
     st = _split(st, v, zeta)

@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 from imrl_jax import ops
-from imrl_jax.learn import cmac
+from imrl_jax.learn import cmac, qlearning
 
 EXPLORATION = 0  # slot of the exploration option
 
@@ -179,8 +179,7 @@ def skill_update(params, weights: jax.Array, table: SkillTable, s: jax.Array, ac
     outcome = jax.vmap(outcome_in_cluster, in_axes=(None, 0, None))(table, slots, cluster_next)
     ended = (cluster_next != table.option_src) | ~table.option_valid
     r = pseudo_reward(outcome, config.step_reward, config.failure_reward)
-    q_next = cmac.q_values_all(params, weights, s_next).max(axis=1)
-    y = jnp.where(ended, r, r + gamma * q_next)
+    y = qlearning.one_step_target(r, cmac.q_values_all(params, weights, s_next), ended, gamma)  # (O,)
     return cmac.update_all(params, weights, s, action, y, jnp.where(learners, lr, 0.0))
 
 

@@ -64,21 +64,12 @@ def init(n_options: int, capacity: int = 2500, dim: int = 4) -> NoveltyMemory:
     )
 
 
-def _sq_dist(x: jax.Array, s: jax.Array) -> jax.Array:
-    """Squared distances (C,) between the columns of x (d, C) and s (d,).
-
-    Written as d elementwise terms, not `jnp.sum(..., axis=0)`: XLA's CPU backend fuses these (and the gather of
-    the option's rows) into one loop, where the reduction over the short middle axis went to a separate, slower
-    kernel (measured: ~2x on the whole observe)."""
-    return sum((x[i] - s[i]) ** 2 for i in range(x.shape[0]))
-
-
 def _nearest(memory: NoveltyMemory, option, s: jax.Array, k: int):
     """Squared distances (C,) to the stored states (inf where invalid) and the k nearest: (d2, (k,) d2, (k,) slot)."""
     if k > memory.capacity:
         raise ValueError(f"k={k} exceeds the memory capacity {memory.capacity}")
     # top_k takes the negated distances straight from the fused distance loop (no separate negation pass).
-    neg_d2 = jnp.where(memory.valid(option), -_sq_dist(memory.states[option], s), -jnp.inf)
+    neg_d2 = jnp.where(memory.valid(option), -ops.sq_dist(memory.states[option], s), -jnp.inf)
     neg, ids = jax.lax.top_k(neg_d2, k)
     return -neg_d2, -neg, ids
 
@@ -98,7 +89,7 @@ def insert(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, n_ca
            exact: bool = False) -> NoveltyMemory:
     """Store `state` (d,) in the memory of `option`, evicting by the rule in the module docstring when full."""
     s = jnp.asarray(state, jnp.float32)
-    d2 = jnp.where(memory.valid(option), _sq_dist(memory.states[option], s), jnp.inf)
+    d2 = jnp.where(memory.valid(option), ops.sq_dist(memory.states[option], s), jnp.inf)
     return _insert(memory, option, option, s, d2, key, n_candidates, exact)
 
 

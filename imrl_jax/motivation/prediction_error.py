@@ -62,9 +62,7 @@ def _neighbours(model: PredictionModel, option, s: jax.Array, k: int):
     """Slots (k,) of the k stored start states nearest to s, and which of them are real (k,) bool."""
     if k > model.capacity:
         raise ValueError(f"k={k} exceeds the model capacity {model.capacity}")
-    x = model.starts[option]
-    # d elementwise terms rather than a sum over the short middle axis: one fused loop on CPU (see novelty).
-    neg_d2 = -sum((x[i] - s[i]) ** 2 for i in range(x.shape[0]))
+    neg_d2 = -ops.sq_dist(model.starts[option], s)  # one fused loop on CPU (ops.sq_dist)
     neg, ids = jax.lax.top_k(jnp.where(model.valid(option), neg_d2, -jnp.inf), k)
     return ids, jnp.isfinite(neg)
 
