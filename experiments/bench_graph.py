@@ -41,15 +41,19 @@ def throughput_at(data, target: int, zeta: float, n_timed: int, n_grow: int):
         g.update(s[pos : pos + 2000], a[pos : pos + 2000], sn[pos : pos + 2000])
         pos += 2000
     seg = slice(pos, pos + n_timed)
-    warm = IFIGE.from_arrays(g.to_arrays())  # same bucket: compiles outside the timing
+    saved = g.to_arrays()
+    warm = IFIGE.from_arrays(saved)  # same bucket: compiles outside the timing
     warm.update(s[seg], a[seg], sn[seg])
     n0 = g.n_nodes
-    t0 = time.perf_counter()
-    g.update(s[seg], a[seg], sn[seg])
-    dt = time.perf_counter() - t0
-    if warm.state.capacity != g.state.capacity:
+    rates = []
+    for _ in range(3):  # fresh copies of the same graph; the machine's speed varies, so report the best and median
+        copy = IFIGE.from_arrays(saved)
+        t0 = time.perf_counter()
+        copy.update(s[seg], a[seg], sn[seg])
+        rates.append(n_timed / (time.perf_counter() - t0))
+    if warm.state.capacity != copy.state.capacity:
         print("   (note: bucket grew during the timed run)")
-    return n0, g.n_nodes, g.state.capacity, n_timed / dt
+    return n0, copy.n_nodes, copy.state.capacity, rates
 
 
 def main(argv=None):
@@ -91,7 +95,8 @@ def bench_throughput(data, q):
         n0, n1, cap, rate = throughput_at(
             data, target, zeta, 1_000 if q else 5_000, n_grow=10_000 if q else 60_000
         )
-        print(f"  ~{target:>4} nodes (zeta={zeta}): {n0}->{n1} nodes, bucket {cap}: {rate:,.0f} transitions/s")
+        print(f"  ~{target:>4} nodes (zeta={zeta}): {n0}->{n1} nodes, bucket {cap}: {max(rate):,.0f} transitions/s "
+              f"(best of 3; median {np.median(rate):,.0f})")
 
 
 def bench_run(data, n_long):

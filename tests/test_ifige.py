@@ -86,6 +86,8 @@ def check_invariants(g: IFIGE):
         if len(ex):
             d = np.sum((ex[:, None, :] - nodes[None]) ** 2, axis=-1)
             np.testing.assert_array_equal(np.argmin(d, axis=1), i)  # each exemplar belongs to its nearest node
+            # The cached radius bounds the exemplars' distances (the local searches rely on it).
+            assert np.sum((ex - nodes[i]) ** 2, axis=1).max() <= float(g.state.node_r2[i]) * (1 + 1e-5) + 1e-12
 
 
 @pytest.fixture(scope="module")
@@ -222,3 +224,17 @@ def test_bad_input_is_rejected():
         g.update(np.zeros((4, 3)), np.full(4, 7), np.zeros((4, 3)))
     with pytest.raises(ValueError, match="zeta"):
         IFIGE(3, zeta=-1.0)
+
+
+def test_local_search_equals_full_search():
+    """The candidate-node searches give bit-identical graphs to searching every node (near=0), also when the
+    candidates often overflow the candidate buffer (near=3) and the full search takes over."""
+    s, a, sn = walk(1500, seed=3, step=0.02)
+    st = init_state(s[0], 256, NV)
+    run = functools.partial(ifige_update, alpha=ALPHA, zeta=0.1)
+    results = {near: run(st, s, a, sn, near=near) for near in (0, 3, 48)}
+    assert int(results[0].n_nodes) > 60 and not bool(results[0].overflow)
+    for near in (3, 48):
+        for name in ("nodes", "ex_s", "ex_next", "ex_action", "ex_time", "ex_d2", "n_nodes"):
+            got, want = np.asarray(getattr(results[near], name)), np.asarray(getattr(results[0], name))
+            np.testing.assert_array_equal(got, want, err_msg=f"near={near}: {name}")

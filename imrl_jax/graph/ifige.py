@@ -43,6 +43,8 @@ from imrl_jax.graph.transition_graph import TransitionGraph
 KMEANS_ITERATIONS = 10  # ALGORITHMS.md §2 step 4: at most 10 iterations of the 2-means split [D]
 BLOCK = 512  # transitions per jitted call; a chunk is cut into blocks so that one compiled length serves all
 GROW_MARGIN = 32  # free node slots wanted before a block; fewer and the bucket doubles
+NEAR = 48  # candidate nodes of a local search; a step with more runs the full search (measured: ~1 % of steps)
+SLACK = 1.0 + 1e-4  # widens the candidate test so that float rounding cannot drop a node the exact bound admits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +85,7 @@ class IFIGEState:
     ex_action: jax.Array  # (C, m) int32 exemplar actions a
     ex_time: jax.Array  # (C, m) int32 insertion step of the exemplar; -1 = empty slot (FIFO order)
     ex_d2: jax.Array  # (C, m) float32 squared distance of each exemplar s to its node (cache)
+    node_r2: jax.Array  # (C,) float32 upper bound on the squared distance of a node to its farthest exemplar s
     step: jax.Array  # () int32 number of transitions processed
     overflow: jax.Array  # () bool, a split was needed with every slot taken (the state is then not trustworthy)
 
@@ -104,6 +107,7 @@ def init_state(start_state, capacity: int, n_exemplars: int) -> IFIGEState:
         ex_action=jnp.zeros((c, m), jnp.int32),
         ex_time=jnp.full((c, m), -1, jnp.int32),
         ex_d2=jnp.zeros((c, m), jnp.float32),
+        node_r2=jnp.zeros((c,), jnp.float32),
         step=jnp.asarray(0, jnp.int32),
         overflow=jnp.asarray(False),
     )
@@ -128,6 +132,7 @@ def grow_capacity(state: IFIGEState, capacity: int) -> IFIGEState:
         ex_action=pad(state.ex_action, 0, 0),
         ex_time=pad(state.ex_time, 0, -1),
         ex_d2=pad(state.ex_d2, 0, 0.0),
+        node_r2=pad(state.node_r2, 0, 0.0),
     )
 
 
@@ -172,10 +177,13 @@ def _get_rows(st: IFIGEState, u):
 
 
 def _set_rows(st: IFIGEState, u, rows) -> IFIGEState:
-    """Write rows back (u scalar, or (k,) with out-of-range entries dropped); in place under jit."""
+    """Write rows back (u scalar, or (k,) with out-of-range entries dropped); in place under jit. The rows' radii
+    are recomputed exactly."""
     rs, rn, ra, rt, rd = rows
     rs, rn = jnp.moveaxis(rs, -2, 0), jnp.moveaxis(rn, -2, 0)
+    r2 = jnp.max(jnp.where(rt >= 0, rd, 0.0), axis=-1)
     return st.replace(
+        node_r2=st.node_r2.at[u].set(r2, mode="drop"),
         ex_s=st.ex_s.at[:, u].set(rs, mode="drop"),
         ex_next=st.ex_next.at[:, u].set(rn, mode="drop"),
         ex_action=st.ex_action.at[u].set(ra, mode="drop"),
@@ -184,38 +192,81 @@ def _set_rows(st: IFIGEState, u, rows) -> IFIGEState:
     )
 
 
-def _when(pred, fn, st: IFIGEState) -> IFIGEState:
-    """fn(st) if pred else st, as a while loop of at most one iteration. `lax.cond` on CPU gives its result a fresh
-    buffer, so the untaken identity branch copies the whole state every step (measured: 2-3x slower per transition
-    at 512 nodes); a while loop updates its carry in place."""
+def _move_node(st: IFIGEState, v, pos) -> IFIGEState:
+    """Put node v at pos (d,), refreshing its cached exemplar distances and radius."""
+    d2 = ops.sq_dist(st.ex_s[:, v], pos)
+    r2 = jnp.max(jnp.where(st.ex_time[v] >= 0, d2, 0.0))
+    return st.replace(
+        nodes=st.nodes.at[:, v].set(pos), ex_d2=st.ex_d2.at[v].set(d2), node_r2=st.node_r2.at[v].set(r2)
+    )
+
+
+def _near_nodes(st: IFIGEState, x, r2, k: int):
+    """Valid nodes u with |u − x|² <= r2 (scalar or (C,)), x itself always included: indices (k,) in increasing
+    order padded with C, their mask (k,), and whether all of them fit in k."""
+    c = st.valid.shape[0]
+    iota = jnp.arange(c)
+    hit = (_d2_nodes(st.nodes[:, x], st.nodes, st.valid) <= r2 * SLACK) | (iota == x)
+    # top_k of -index picks the hits in increasing index order (measured: as fast as jnp.nonzero(size=k) here).
+    score, idx = jax.lax.top_k(jnp.where(hit, -iota.astype(jnp.float32), -jnp.inf), max(1, min(k, c)))
+    ok = score > -jnp.inf
+    return jnp.where(ok, idx, c), ok, jnp.sum(hit) <= k
+
+
+def _nearest(points, st: IFIGEState, idx, ok):
+    """Nearest node (k,)-index among candidates idx/ok for feature-major points (d, m) and the squared distances
+    (m, k); ties go to the lower node index (idx is increasing), as a full argmin does."""
+    d2 = _d2_nodes(points, st.nodes[:, jnp.minimum(idx, st.valid.shape[0] - 1)], ok)
+    return ops.argmin(d2, axis=-1), d2
+
+
+def _when(pred, fn, st):
+    """fn(st) if pred else st (any pytree), as a while loop of at most one iteration. `lax.cond` on CPU gives its
+    result a fresh buffer, so the untaken identity branch copies the whole state every step (measured: 2-3x slower
+    per transition at 512 nodes); a while loop updates its carry in place."""
     return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.asarray(False), fn(c[1])), (pred, st))[1]
 
 
-def _settle(st: IFIGEState, x, active) -> IFIGEState:
+def _settle(st: IFIGEState, x, active, near: int) -> IFIGEState:
     """Hand every exemplar to its nearest node after node x alone changed position (or was added); a no-op when
     `active` is False.
 
-    Only x's exemplars can leave for another node (OUT) and exemplars of other nodes can only come to x (IN), so
-    the work is one (m, C) search for x's exemplars and one (C, m) comparison with the cached distances. Each node
-    ends up holding the n_v newest exemplars it is nearest to: x's leavers are set aside, x takes in its newcomers,
-    then the leavers go to their new nodes. The loops carry only single rows, never the big state arrays.
+    Only x's exemplars can leave for another node (OUT) and exemplars of other nodes can only come to x (IN).
+    Each node ends up holding the n_v newest exemplars it is nearest to: x's leavers are set aside, x takes in its
+    newcomers, then the leavers go to their new nodes. The loops carry only single rows, never the big state arrays.
+
+    Both searches are local. An exemplar e of x can only go to a node u with d(e, u) <= d(e, x) <= r_x, so
+    d(u, x) <= 2 r_x (triangle inequality); an exemplar of u can only come to x if d(u, x) <= 2 r_u (r = a node's
+    cached exemplar radius, `node_r2`). So only the nodes within 2 max(r_x, r_u) of x are searched: 10-25 of
+    ~400 on the multi-valley. A step with more than `near` of them runs the same code over every node.
     """
-    c, m = st.ex_time.shape
+    c = st.valid.shape[0]
+    idx, ok, fits = _near_nodes(st, x, 4.0 * jnp.maximum(st.node_r2[x], st.node_r2), near)
+    st = _when(fits, lambda st: _settle_among(st, x, active, idx, ok), st)
+    return _when(~fits, lambda st: _settle_among(st, x, active, jnp.arange(c), st.valid), st)
+
+
+def _settle_among(st: IFIGEState, x, active, idx, ok) -> IFIGEState:
+    """`_settle` with the search restricted to the nodes idx (k,) where ok (k,) (increasing, x among them)."""
+    c = st.valid.shape[0]
     row = _get_rows(st, x)
-    row_s, row_n, row_a, row_t, row_d2 = row
+    row_s, _, _, row_t, _ = row
     # OUT: x's exemplars whose nearest node is now another one (ties go to the lower index, as argmin does).
-    d2_row = _d2_nodes(jnp.moveaxis(row_s, -2, 0), st.nodes, st.valid)  # (m, C)
-    nn_row = ops.argmin(d2_row, axis=-1)
+    col, d2_row = _nearest(jnp.moveaxis(row_s, -2, 0), st, idx, ok)  # (m,), (m, k)
+    nn_row = idx[col]
+    d2_leaver = jnp.take_along_axis(d2_row, col[:, None], axis=1)[:, 0]  # (m,) distance to the new node
     out = active & (row_t >= 0) & (nn_row != x)
 
-    # IN: exemplars of other nodes that x is now nearer to than their own node.
-    d2_x = ops.sq_dist(st.ex_s, st.nodes[:, x])  # (C, m)
-    owner = jnp.arange(c)[:, None]
-    closer = (d2_x < st.ex_d2) | ((d2_x == st.ex_d2) & (x < owner))
-    incoming = active & (st.ex_time >= 0) & closer & (owner != x)
+    # IN: exemplars of the candidate nodes that x is now nearer to than their own node.
+    safe = jnp.minimum(idx, c - 1)
+    d2_x = ops.sq_dist(st.ex_s[:, safe], st.nodes[:, x])  # (k, m)
+    ex_d2, ex_t = st.ex_d2[safe], st.ex_time[safe]
+    owner = idx[:, None]
+    closer = (d2_x < ex_d2) | ((d2_x == ex_d2) & (x < owner))
+    incoming = active & ok[:, None] & (ex_t >= 0) & closer & (owner != x)
     # Most steps move nothing: skip the hand-over then (measured: about 2x faster on CPU than running it masked).
     moved = jnp.any(out) | jnp.any(incoming)
-    return _when(moved, lambda st: _hand_over(st, x, row, d2_row, nn_row, out, d2_x, incoming), st)
+    return _when(moved, lambda st: _hand_over(st, x, row, nn_row, d2_leaver, out, idx, d2_x, incoming), st)
 
 
 def _newest(scores, n, m):
@@ -231,17 +282,19 @@ def _newest(scores, n, m):
     return jax.lax.fori_loop(0, jnp.minimum(n, m), pick, (scores, jnp.zeros((m,), jnp.int32)))[1]
 
 
-def _hand_over(st: IFIGEState, x, row, d2_row, nn_row, out, d2_x, incoming) -> IFIGEState:
-    """The moving part of `_settle` (same arguments as computed there)."""
+def _hand_over(st: IFIGEState, x, row, nn_row, d2_leaver, out, idx, d2_x, incoming) -> IFIGEState:
+    """The moving part of `_settle` (same arguments as computed in `_settle_among`)."""
     c, m = st.ex_time.shape
     row_s, row_n, row_a, row_t, row_d2 = row
+    safe = jnp.minimum(idx, c - 1)
     # Only the n_v newest newcomers can end up in x's row, so gather just those (`_newest`, no work when there are
     # none). No loop below reads a state array: XLA on CPU would copy the whole array on every step if one did.
     n_in = jnp.sum(incoming)
-    scores = jnp.where(incoming, st.ex_time, -1).reshape(-1)
-    top = _newest(scores, n_in, m)
-    tu, tj = top // m, top % m
-    cand = (st.ex_s[:, tu, tj], st.ex_next[:, tu, tj], st.ex_action[tu, tj], st.ex_time[tu, tj], d2_x[tu, tj])
+    ex_t = st.ex_time[safe]
+    top = _newest(jnp.where(incoming, ex_t, -1).reshape(-1), n_in, m)
+    tk, tj = top // m, top % m
+    tu = safe[tk]
+    cand = (st.ex_s[:, tu, tj], st.ex_next[:, tu, tj], st.ex_action[tu, tj], st.ex_time[tu, tj], d2_x[tk, tj])
     cand_ok = (jnp.arange(m) < n_in) & (cand[3] >= 0)
 
     def in_body(k, buf):
@@ -250,15 +303,14 @@ def _hand_over(st: IFIGEState, x, row, d2_row, nn_row, out, d2_x, incoming) -> I
 
     start = (row_s, row_n, row_a, jnp.where(out, -1, row_t), row_d2)
     new_row = jax.lax.fori_loop(0, jnp.minimum(n_in, m), in_body, start)
-    st = st.replace(ex_time=jnp.where(incoming, -1, st.ex_time))  # newcomers leave their old nodes
+    # Newcomers leave their old nodes (whose radii stay upper bounds).
+    st = st.replace(ex_time=st.ex_time.at[idx].set(jnp.where(incoming, -1, ex_t), mode="drop"))
     st = _set_rows(st, x, new_row)
 
     # OUT, continued: gather each leaver's target row once (the first leaver with that target holds the buffer).
     same = out[:, None] & out[None, :] & (nn_row[:, None] == nn_row[None, :])
     rep = ops.argmax(same, axis=1)  # for a leaver j: the first leaver with the same target
     targets = _get_rows(st, nn_row)  # (m, ...) one row per leaver
-
-    d2_leaver = jnp.take_along_axis(d2_row, nn_row[:, None], axis=1)[:, 0]  # (m,) distance to the new node
 
     def out_body(carry):
         bufs, mask = carry
@@ -287,7 +339,7 @@ def _kmeans2(points, mask, c1, c2):
     return jax.lax.fori_loop(0, KMEANS_ITERATIONS, step, (c1, c2))
 
 
-def _split(st: IFIGEState, v, zeta) -> IFIGEState:
+def _split(st: IFIGEState, v, zeta, near: int) -> IFIGEState:
     """Replace v by the centres of a 2-means clustering of S_v when its farthest pair is farther than ζ.
 
     A full graph cannot split: it sets `overflow` instead (the host object then retries with more capacity).
@@ -306,21 +358,22 @@ def _split(st: IFIGEState, v, zeta) -> IFIGEState:
     full = st.n_nodes >= c
     do = need & ~full
     st = st.replace(overflow=st.overflow | (need & full))
-    return _when(do, lambda st: _do_split(st, v, s_v, mask, i, j), st)
+    return _when(do, lambda st: _do_split(st, v, s_v, mask, i, j, near), st)
 
 
-def _do_split(st: IFIGEState, v, s_v, mask, i, j) -> IFIGEState:
+def _do_split(st: IFIGEState, v, s_v, mask, i, j, near: int) -> IFIGEState:
     """The split itself: the second 2-means centre becomes a new node w, then v moves to the first. Each change is
     followed by a settle, so that every exemplar (S_v's included) ends at its nearest node (ALGORITHMS.md §2)."""
     c1, c2 = _kmeans2(s_v, mask, s_v[:, i], s_v[:, j])
     w = st.n_nodes
     st = st.replace(nodes=st.nodes.at[:, w].set(c2), valid=st.valid.at[w].set(True), n_nodes=st.n_nodes + 1)
-    st = _settle(st, w, jnp.asarray(True))
-    st = st.replace(nodes=st.nodes.at[:, v].set(c1), ex_d2=st.ex_d2.at[v].set(ops.sq_dist(st.ex_s[:, v], c1)))
-    return _settle(st, v, jnp.asarray(True))
+    st = st.replace(node_r2=st.node_r2.at[w].set(0.0))  # w holds no exemplars yet
+    st = _settle(st, w, jnp.asarray(True), near)
+    st = _move_node(st, v, c1)
+    return _settle(st, v, jnp.asarray(True), near)
 
 
-def _transition(st: IFIGEState, s, a, sn, alpha, zeta) -> IFIGEState:
+def _transition(st: IFIGEState, s, a, sn, alpha, zeta, near: int = NEAR) -> IFIGEState:
     """Process one transition (steps 1-4 of the module docstring); s, sn (d,); requires n_nodes >= 1."""
     t = st.step
     d2_s = _d2_nodes(s, st.nodes, st.valid)  # (C,)
@@ -332,7 +385,11 @@ def _transition(st: IFIGEState, s, a, sn, alpha, zeta) -> IFIGEState:
     S, SN = st.ex_s[:, v], st.ex_next[:, v]  # (d, m)
     mask = st.ex_time[v] >= 0
     mean_s, n_s = _masked_mean(S, mask)
-    nn_next = ops.argmin(_d2_nodes(SN, st.nodes, st.valid), axis=-1)  # (m,)
+    # NN_V(s') for each s' of T_v, among the nodes within 2 max|s' − v| of v: no nearer node can lie farther out.
+    reach2 = jnp.max(jnp.where(mask, ops.sq_dist(SN, vpos), 0.0))
+    idx, ok, fits = _near_nodes(st, v, 4.0 * reach2, near)
+    nn_next = idx[_nearest(SN, st, idx, ok)[0]]
+    nn_next = _when(~fits, lambda _: ops.argmin(_d2_nodes(SN, st.nodes, st.valid), axis=-1), nn_next)  # (m,)
     mean_out, n_out = _masked_mean(st.nodes[:, nn_next] - SN + S, mask)
     # Incoming: transitions of T_v whose s' is nearest to v; NN_V(s) = v for every s in S_v (the invariant).
     mean_in, n_in = _masked_mean(vpos[:, None] - S + SN, mask & (nn_next == v))
@@ -342,17 +399,18 @@ def _transition(st: IFIGEState, s, a, sn, alpha, zeta) -> IFIGEState:
     )
     f_g = jnp.where((n_out > 0) | (n_in > 0), target_g - vpos, 0.0)
     new_v = vpos + alpha * 0.5 * (f_s + f_g)
-    st = st.replace(nodes=st.nodes.at[:, v].set(new_v), ex_d2=st.ex_d2.at[v].set(ops.sq_dist(S, new_v)))
+    st = _move_node(st, v, new_v)
 
-    st = _settle(st, v, jnp.asarray(True))
-    st = _split(st, v, zeta)
+    st = _settle(st, v, jnp.asarray(True), near)
+    st = _split(st, v, zeta, near)
     return st.replace(step=t + 1)
 
 
-@functools.partial(jax.jit, static_argnames=("alpha", "zeta"))
-def ifige_update(state: IFIGEState, states, actions, next_states, n_valid=None, *, alpha=0.25, zeta=0.3):
+@functools.partial(jax.jit, static_argnames=("alpha", "zeta", "near"))
+def ifige_update(state: IFIGEState, states, actions, next_states, n_valid=None, *, alpha=0.25, zeta=0.3, near=NEAR):
     """Process a chunk (T, d), (T,), (T, d) strictly in order; only the first `n_valid` (default T) are used,
-    so that a short chunk can be padded to a compiled length.
+    so that a short chunk can be padded to a compiled length. `near`: candidate nodes of the local searches (any
+    value gives the same result; 0 always searches every node).
 
     Pure and jitted; it cannot raise: check `state.overflow` afterwards (see the module docstring).
     """
@@ -360,13 +418,13 @@ def ifige_update(state: IFIGEState, states, actions, next_states, n_valid=None, 
         n_valid = states.shape[0]
 
     def body(i, st):
-        return _transition(st, states[i], actions[i], next_states[i], alpha, zeta)
+        return _transition(st, states[i], actions[i], next_states[i], alpha, zeta, near)
 
     return jax.lax.fori_loop(0, n_valid, body, state)
 
 
-@functools.partial(jax.jit, static_argnames=("alpha", "zeta"))
-def ifige_update_batch(states_batch: IFIGEState, states, actions, next_states, *, alpha=0.25, zeta=0.3):
+@functools.partial(jax.jit, static_argnames=("alpha", "zeta", "near"))
+def ifige_update_batch(states_batch: IFIGEState, states, actions, next_states, *, alpha=0.25, zeta=0.3, near=NEAR):
     """`ifige_update` vmapped over a leading seed axis: state pytree (B, ...), chunk (B, T, d), (B, T), (B, T, d).
 
     All seeds share one capacity and chunk length; grow the capacity with
@@ -375,11 +433,16 @@ def ifige_update_batch(states_batch: IFIGEState, states, actions, next_states, *
 
     def one(st, s, a, sn):
         def body(st, x):
-            return _transition(st, *x, alpha, zeta), None
+            return _transition(st, *x, alpha, zeta, near), None
 
         return jax.lax.scan(body, st, (s, a, sn))[0]
 
     return jax.vmap(one)(states_batch, states, actions, next_states)
+
+
+def _radii(ex_time, ex_d2) -> np.ndarray:
+    """Exact `node_r2` (n,) from saved rows (n, m): the largest cached exemplar distance of each node."""
+    return np.max(np.where(np.asarray(ex_time) >= 0, np.asarray(ex_d2, np.float32), 0.0), axis=1).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------------- host object
@@ -594,6 +657,7 @@ class IFIGE:
             ex_action=st.ex_action.at[:n].set(np.asarray(arrays["ex_action"], np.int32)),
             ex_time=st.ex_time.at[:n].set(np.asarray(arrays["ex_time"], np.int32)),
             ex_d2=st.ex_d2.at[:n].set(np.asarray(arrays["ex_d2"], np.float32)),
+            node_r2=st.node_r2.at[:n].set(_radii(arrays["ex_time"], arrays["ex_d2"])),
             step=jnp.asarray(int(arrays["step"]), jnp.int32),
         )
         return g
