@@ -238,3 +238,19 @@ def test_local_search_equals_full_search():
         for name in ("nodes", "ex_s", "ex_next", "ex_action", "ex_time", "ex_d2", "n_nodes"):
             got, want = np.asarray(getattr(results[near], name)), np.asarray(getattr(results[0], name))
             np.testing.assert_array_equal(got, want, err_msg=f"near={near}: {name}")
+
+
+def test_growing_capacity_buckets_give_the_same_graph(monkeypatch, data, one_by_one):
+    """Small buckets that double mid-block (the overflow retry) end in the same graph as one large bucket."""
+    import imrl_jax.graph.ifige as ifige_module
+
+    monkeypatch.setattr(ifige_module, "MIN_BUCKET", 4)
+    monkeypatch.setattr(ifige_module, "GROW_MARGIN", 1)
+    s, a, sn = data
+    g = IFIGE(3, alpha=ALPHA, zeta=ZETA, n_exemplars=NV, capacity=256)
+    g.update(s[:40], a[:40], sn[:40])
+    first = g.state.capacity
+    g.update(s[40:], a[40:], sn[40:])
+    assert first < g.state.capacity < 256, (first, g.state.capacity)
+    for k, v in one_by_one[0].to_arrays().items():
+        np.testing.assert_array_equal(g.to_arrays()[k], v, err_msg=k)

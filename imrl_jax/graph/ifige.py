@@ -43,6 +43,8 @@ from imrl_jax.graph.transition_graph import TransitionGraph
 KMEANS_ITERATIONS = 10  # ALGORITHMS.md §2 step 4: at most 10 iterations of the 2-means split [D]
 BLOCK = 512  # transitions per jitted call; a chunk is cut into blocks so that one compiled length serves all
 GROW_MARGIN = 32  # free node slots wanted before a block; fewer and the bucket doubles
+MIN_BUCKET = 256  # smallest node capacity compiled: each bucket compiles ~4 s, and with the local searches a
+# bigger bucket costs a small graph little (measured: the README main job spent 29 s in IFIGE with 64, 13 s with 256)
 NEAR = 48  # candidate nodes of a local search; a step with more runs the full search (measured: ~1 % of steps)
 SLACK = 1.0 + 1e-4  # widens the candidate test so that float rounding cannot drop a node the exact bound admits
 
@@ -339,38 +341,54 @@ def _kmeans2(points, mask, c1, c2):
     return jax.lax.fori_loop(0, KMEANS_ITERATIONS, step, (c1, c2))
 
 
-def _split(st: IFIGEState, v, zeta, near: int) -> IFIGEState:
-    """Replace v by the centres of a 2-means clustering of S_v when its farthest pair is farther than ζ.
+def _settle_and_split(st: IFIGEState, v, zeta, near: int) -> IFIGEState:
+    """Settle v (just moved); then, if the farthest pair of S_v is farther apart than ζ, split v: the second
+    2-means centre becomes a new node w (settle w), then v moves to the first (settle v), so that every exemplar,
+    S_v's included, ends at its nearest node (ALGORITHMS.md §2). A full graph cannot split: it sets `overflow`
+    instead (the host object then retries with more capacity).
 
-    A full graph cannot split: it sets `overflow` instead (the host object then retries with more capacity).
-    """
-    s_v = st.ex_s[:, v]  # (d, m)
-    mask = st.ex_time[v] >= 0
+    The (up to) three settles are rounds of one loop, so the settle code is compiled once, not three times
+    (measured: compile time 5.3 -> 3 s per capacity bucket)."""
     c, m = st.ex_time.shape
-    pair_d2 = sum((s_v[k][:, None] - s_v[k][None, :]) ** 2 for k in range(s_v.shape[0]))
-    pair_d2 = jnp.where(mask[:, None] & mask[None, :], pair_d2, -1.0)
-    flat = ops.argmax(pair_d2)
-    i, j = flat // m, flat % m
-    need = pair_d2[i, j] > zeta**2
-    # Seed the first centre (which keeps v's slot) with the older exemplar of the pair: independent of slot order.
-    older_first = st.ex_time[v, i] <= st.ex_time[v, j]
-    i, j = jnp.where(older_first, i, j), jnp.where(older_first, j, i)
-    full = st.n_nodes >= c
-    do = need & ~full
-    st = st.replace(overflow=st.overflow | (need & full))
-    return _when(do, lambda st: _do_split(st, v, s_v, mask, i, j, near), st)
 
+    def plan(carry):  # after round 0: the split test
+        st, n, w, c1 = carry
+        s_v, mask = st.ex_s[:, v], st.ex_time[v] >= 0  # (d, m), (m,)
+        pair_d2 = sum((s_v[k][:, None] - s_v[k][None, :]) ** 2 for k in range(s_v.shape[0]))
+        pair_d2 = jnp.where(mask[:, None] & mask[None, :], pair_d2, -1.0)
+        flat = ops.argmax(pair_d2)
+        i, j = flat // m, flat % m
+        need = pair_d2[i, j] > zeta**2
+        # Seed the first centre (which keeps v's slot) with the older exemplar of the pair: independent of slots.
+        older_first = st.ex_time[v, i] <= st.ex_time[v, j]
+        i, j = jnp.where(older_first, i, j), jnp.where(older_first, j, i)
+        full = st.n_nodes >= c
+        st = st.replace(overflow=st.overflow | (need & full))
 
-def _do_split(st: IFIGEState, v, s_v, mask, i, j, near: int) -> IFIGEState:
-    """The split itself: the second 2-means centre becomes a new node w, then v moves to the first. Each change is
-    followed by a settle, so that every exemplar (S_v's included) ends at its nearest node (ALGORITHMS.md §2)."""
-    c1, c2 = _kmeans2(s_v, mask, s_v[:, i], s_v[:, j])
-    w = st.n_nodes
-    st = st.replace(nodes=st.nodes.at[:, w].set(c2), valid=st.valid.at[w].set(True), n_nodes=st.n_nodes + 1)
-    st = st.replace(node_r2=st.node_r2.at[w].set(0.0))  # w holds no exemplars yet
-    st = _settle(st, w, jnp.asarray(True), near)
-    st = _move_node(st, v, c1)
-    return _settle(st, v, jnp.asarray(True), near)
+        def split(carry):
+            st, _, _, _ = carry
+            c1, c2 = _kmeans2(s_v, mask, s_v[:, i], s_v[:, j])
+            w = st.n_nodes
+            st = st.replace(
+                nodes=st.nodes.at[:, w].set(c2),
+                valid=st.valid.at[w].set(True),
+                n_nodes=w + 1,
+                node_r2=st.node_r2.at[w].set(0.0),  # w holds no exemplars yet
+            )
+            return st, jnp.asarray(3, jnp.int32), w, c1
+
+        return _when(need & ~full, split, (st, n, w, c1))
+
+    def body(carry):
+        st, k, n, w, c1 = carry
+        st = _when(k == 2, lambda st: _move_node(st, v, c1), st)
+        st = _settle(st, jnp.where(k == 1, w, v), jnp.asarray(True), near)
+        st, n, w, c1 = _when(k == 0, plan, (st, n, w, c1))
+        return st, k + 1, n, w, c1
+
+    one, zero = jnp.asarray(1, jnp.int32), jnp.asarray(0, jnp.int32)
+    start = (st, zero, one, jnp.asarray(v, jnp.int32), jnp.zeros_like(st.nodes[:, 0]))
+    return jax.lax.while_loop(lambda carry: carry[1] < carry[2], body, start)[0]
 
 
 def _transition(st: IFIGEState, s, a, sn, alpha, zeta, near: int = NEAR) -> IFIGEState:
@@ -401,8 +419,7 @@ def _transition(st: IFIGEState, s, a, sn, alpha, zeta, near: int = NEAR) -> IFIG
     new_v = vpos + alpha * 0.5 * (f_s + f_g)
     st = _move_node(st, v, new_v)
 
-    st = _settle(st, v, jnp.asarray(True), near)
-    st = _split(st, v, zeta, near)
+    st = _settle_and_split(st, v, zeta, near)
     return st.replace(step=t + 1)
 
 
@@ -447,7 +464,7 @@ def _radii(ex_time, ex_d2) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------- host object
 def _round_capacity(n: int, limit: int) -> int:
-    c = 64
+    c = MIN_BUCKET
     while c < n:
         c *= 2
     return min(c, limit)
@@ -458,7 +475,7 @@ class IFIGE:
 
     dim: state dimension (scaled [0, 1] states). capacity: the most nodes the graph may ever have; reaching it
     raises `IFIGECapacityError` (the graph is left as it was before the failing `update`). Internally arrays are
-    sized to a power-of-two bucket >= 64 that doubles as the graph grows, so cost follows the actual node count.
+    sized to a power-of-two bucket >= MIN_BUCKET that doubles as the graph grows, so cost follows the node count.
     n_actions: number of discrete actions (per-action edge counts); pass actions=None for action-free data.
     """
 
