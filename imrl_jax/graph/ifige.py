@@ -45,7 +45,7 @@ BLOCK = 512  # transitions per jitted call; a chunk is cut into blocks so that o
 GROW_MARGIN = 32  # free node slots wanted before a block; fewer and the bucket doubles
 MIN_BUCKET = 256  # smallest node capacity compiled: each bucket compiles ~4 s, and with the local searches a
 # bigger bucket costs a small graph little (measured: the README main job spent 29 s in IFIGE with 64, 13 s with 256)
-NEAR = 48  # candidate nodes of a local search; a step with more runs the full search (measured: ~1 % of steps)
+NEAR = 48  # candidate nodes of a local search; more and the full search runs (2-8 % of nodes at 150 000 steps)
 SLACK = 1.0 + 1e-4  # widens the candidate test so that float rounding cannot drop a node the exact bound admits
 
 
@@ -348,7 +348,7 @@ def _settle_and_split(st: IFIGEState, v, zeta, near: int) -> IFIGEState:
     instead (the host object then retries with more capacity).
 
     The (up to) three settles are rounds of one loop, so the settle code is compiled once, not three times
-    (measured: compile time 5.3 -> 3 s per capacity bucket)."""
+    (measured: compile time 5.3 -> 3.8 s per capacity bucket)."""
     c, m = st.ex_time.shape
 
     def plan(carry):  # after round 0: the split test
