@@ -96,7 +96,9 @@ def stack(tables: Sequence[SkillTable]) -> SkillTable:
 
 def nearest_cluster(table: SkillTable, s: jax.Array) -> jax.Array:
     """Cluster of the valid node nearest to s (d,): () int32; −1 when the table has no nodes."""
-    d2 = jnp.sum((table.nodes - s[None, :]) ** 2, axis=-1)
+    # Feature-major distances (d elementwise terms): XLA's CPU reduction over the minor axis of 4 in (N, d) was
+    # ~17 µs per seed and step at N = 1 024, a sixth of a prediction-error agent step (measured in a trace).
+    d2 = ops.sq_dist(jnp.moveaxis(table.nodes, -1, 0), s)
     i = ops.argmin(jnp.where(table.node_valid, d2, jnp.inf))
     return jnp.where(jnp.any(table.node_valid), table.node_cluster[i], -1)
 
