@@ -188,6 +188,9 @@ def test_valley_index_matches_reference(n):
     got = np.asarray(jax.jit(env.valley_index)(pts))
     want = np.array([ref_valley(float(x), float(y), n) for x, y in pts])
     np.testing.assert_array_equal(got, want)
+    host = env.valley_index(pts)  # a numpy input is computed in numpy
+    assert isinstance(host, np.ndarray)
+    np.testing.assert_array_equal(host, want)
     assert set(np.unique(got)) <= set(range(n * n))
 
 

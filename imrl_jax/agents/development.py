@@ -351,7 +351,7 @@ class Results:
 def _label_valleys(env: MultiValley, nodes_scaled: np.ndarray) -> np.ndarray:
     low, high = env.bounds
     raw = low + nodes_scaled * (high - low)
-    return np.asarray(env.valley_index(jnp.asarray(raw[:, :2])))
+    return env.valley_index(np.asarray(raw[:, :2]))  # numpy: no compile per graph size
 
 
 def _graph_record(env, graph, partition) -> dict[str, np.ndarray]:

@@ -107,10 +107,12 @@ class MultiValley:
 
     def valley_index(self, position: jax.Array) -> jax.Array:
         """Valley index i + n·j of a position (..., 2); a point exactly on a ridge belongs to the lower
-        valley."""
-        position = jnp.asarray(position)
-        ridges = jnp.asarray(self.ridges_1d)
-        per_axis = jnp.sum(position[..., :, None] > ridges, axis=-1).astype(jnp.int32)
+        valley. A numpy input is computed in numpy (host-side labelling of graphs of any size without a compile per
+        shape)."""
+        xp = np if isinstance(position, np.ndarray) else jnp
+        position = xp.asarray(position)
+        ridges = xp.asarray(self.ridges_1d)
+        per_axis = xp.sum(position[..., :, None] > ridges, axis=-1).astype(xp.int32)
         return per_axis[..., 0] + self.n_valleys * per_axis[..., 1]
 
     def in_floor(self, position: jax.Array, valley: jax.Array, params: EnvParams | None = None) -> jax.Array:

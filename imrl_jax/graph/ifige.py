@@ -632,6 +632,9 @@ class IFIGE:
         """The whole state as plain numpy arrays (round-trips through `from_arrays`)."""
         n = self.n_nodes
         st = self._state if self._state is not None else init_state(np.zeros(self.dim), 1, self.config.n_exemplars)
+        # To numpy first, then slice: slicing the device arrays to a new n each time compiled a slice per call
+        # (measured: 0.27 s per graph, 10 s of a 50 000-step development run with snapshots).
+        st = jax.device_get(st)
         return {
             "dim": np.asarray(self.dim),
             "alpha": np.asarray(self.config.alpha),
@@ -640,12 +643,12 @@ class IFIGE:
             "capacity": np.asarray(self.capacity),
             "n_actions": np.asarray(self.n_actions),
             "step": np.asarray(st.step),
-            "nodes": np.asarray(st.nodes[:, :n].T),  # (n, dim)
-            "ex_s": np.asarray(st.ex_s[:, :n]).transpose(1, 2, 0),  # (n, n_v, dim)
-            "ex_next": np.asarray(st.ex_next[:, :n]).transpose(1, 2, 0),
-            "ex_action": np.asarray(st.ex_action[:n]),
-            "ex_time": np.asarray(st.ex_time[:n]),
-            "ex_d2": np.asarray(st.ex_d2[:n]),
+            "nodes": np.asarray(st.nodes)[:, :n].T,  # (n, dim)
+            "ex_s": np.asarray(st.ex_s)[:, :n].transpose(1, 2, 0),  # (n, n_v, dim)
+            "ex_next": np.asarray(st.ex_next)[:, :n].transpose(1, 2, 0),
+            "ex_action": np.asarray(st.ex_action)[:n],
+            "ex_time": np.asarray(st.ex_time)[:n],
+            "ex_d2": np.asarray(st.ex_d2)[:n],
         }
 
     @classmethod
