@@ -83,15 +83,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.trials < 1 or args.max_steps < 1 or args.practice < 0:
         ap.error("--trials and --max-steps must be positive, --practice >= 0")
-    if args.option_gamma is not None and not 0.0 <= args.option_gamma <= 1.0:
-        ap.error(f"--option-gamma must lie in [0, 1], got {args.option_gamma}")
-    snap = T.read_snapshot(args.snapshot)
     cfg = T.TaskConfig()
+    try:  # the skills' discount, validated by the rule the agents use
+        gamma = options.discount(cfg.options.replace(gamma=args.option_gamma), cfg.qlearning.gamma)
+    except ValueError as e:
+        ap.error(f"--option-gamma: {e}")
+    snap = T.read_snapshot(args.snapshot)
     env = MultiValley(cfg.n_valleys)
     params = env.default_params
     low, high = env.bounds
     rng = np.random.default_rng(0)
-    gamma = cfg.qlearning.gamma if args.option_gamma is None else args.option_gamma
 
     def one_cmac(off, w, o):  # skill o's coding alone: the loops then carry one coding's weights, not all
         return cmac.CMACParams(off[o][None], cfg.options.resolutions, cfg.options.n_tilings), w[o][None]

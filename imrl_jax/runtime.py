@@ -6,7 +6,8 @@ its intra-op threads ("outer_dimension_partitions" in the compiled HLO); for IFI
 200-node graph, 10 000 transitions, the jitted `ifige_update` alone): one graph 15 200 transitions/s with the
 default pool, 28 000–30 800 with one thread; two graphs in two Python threads 52 700 in all with the default pool,
 30 700 with one thread (the two calls then queue for it). Through the `IFIGE` host object the gains are smaller
-(docs/graph.md). So use it for one graph at a time (`bench_graph.py --single-thread`); the development agent, which
+(docs/graph.md; these figures predate IFIGE's local searches, which made both settings faster). So use it for one
+graph at a time (`bench_graph.py --single-thread`); the development agent, which
 runs a graph per seed in a thread pool, keeps the default.
 """
 
