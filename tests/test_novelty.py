@@ -152,18 +152,48 @@ def test_interface_registry_and_reset():
         novelty.reward(novelty.init(1, 5, 2), 0, jnp.zeros(2))
 
 
-def test_observe_equals_reward_then_insert():
+@pytest.mark.parametrize("k", [1, 2, 10])
+@pytest.mark.parametrize("grid", [False, True])
+def test_observe_equals_reward_then_insert(k, grid):
+    # observe reads the new state's nearest neighbour off the reward's top-k (k >= 2) where insert searches all
+    # slots; on a coarse grid many stored states repeat, so distances tie and the tie rule (lower slot) is tested.
     mem = novelty.init(2, 12, 3)
     rng = np.random.default_rng(5)
-    for i in range(30):
-        s = jnp.asarray(rng.random(3), jnp.float32)
+    observe = jax.jit(novelty.observe, static_argnames="k")
+    ties = 0
+    for i in range(40):
+        s = jnp.asarray(rng.integers(3, size=3) * 0.5 if grid else rng.random(3), jnp.float32)
         key = jax.random.key(i)
-        r, m2 = jax.jit(novelty.observe)(mem, 1, s, key)
-        assert float(r) == pytest.approx(float(novelty.reward(mem, 1, s)), rel=1e-6, abs=1e-7)
+        r, m2 = observe(mem, 1, s, key, k=k)
+        assert float(r) == pytest.approx(float(novelty.reward(mem, 1, s, k=k)), rel=1e-6, abs=1e-7)
         m1 = novelty.insert(mem, 1, s, key)
         for a, b in zip(jax.tree.leaves(m1), jax.tree.leaves(m2), strict=True):
+            # slots exactly; distances to float32 rounding (eager and jitted code may round differently)
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+            assert np.issubdtype(np.asarray(a).dtype, np.floating) or np.array_equal(np.asarray(a), np.asarray(b))
+        d2 = np.asarray(((mem.states[1].T[: int(mem.count[1])] - s) ** 2).sum(1))
+        ties += int(len(d2) > 1 and np.sort(d2)[0] == np.sort(d2)[1])
         mem = m2
+    assert int(mem.count[1]) == 12  # the eviction branch ran
+    assert (ties > 5) == grid
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_observe_replacing_its_own_nearest_neighbour(k):
+    # 1-D memory full of 0, 0.01, 0.015, 1: the pair 0.01 / 0.015 is the most redundant. A new state at 0.3 has
+    # 0.015 nearest and 0.01 second; with a key whose candidates reach 0.015 first, 0.015 is evicted, and the new
+    # state's cached neighbour must be 0.01 (slot 1), not the slot it replaces.
+    mem = novelty.init(1, 4, 1)
+    for i, x in enumerate([0.0, 0.01, 0.015, 1.0]):
+        mem = novelty.insert(mem, 0, jnp.array([x]), jax.random.key(i))
+    key = next(key for key in jax.random.split(jax.random.key(7), 50)
+               if [c for c in np.asarray(novelty.eviction_candidates(key, 25, 4)) if c in (1, 2)][0] == 2)
+    _, m2 = novelty.observe(mem, 0, jnp.array([0.3]), key, k=k)
+    np.testing.assert_allclose(np.asarray(m2.states[0, 0]), [0.0, 0.01, 0.3, 1.0], rtol=1e-6)
+    assert int(m2.nn_idx[0, 2]) == 1
+    assert float(m2.nn_d2[0, 2]) == pytest.approx(0.29**2, rel=1e-5)
+    m1 = novelty.insert(mem, 0, jnp.array([0.3]), key)
+    assert int(m1.nn_idx[0, 2]) == 1
 
 
 def test_capacity_one_memory():

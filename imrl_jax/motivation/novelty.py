@@ -70,7 +70,10 @@ def _nearest(memory: NoveltyMemory, option, s: jax.Array, k: int):
         raise ValueError(f"k={k} exceeds the memory capacity {memory.capacity}")
     # top_k takes the negated distances straight from the fused distance loop (no separate negation pass).
     neg_d2 = jnp.where(memory.valid(option), -ops.sq_dist(memory.states[option], s), -jnp.inf)
-    neg, ids = jax.lax.top_k(neg_d2, k)
+    # The barrier keeps XLA from folding later slices of the result (ids[0], ids[1] in the insert) into the top_k:
+    # its CPU backend turns top_k into the fast TopK call only when the whole result is used, and otherwise into a
+    # full sort of the 2 500 entries (measured ~30x slower per observe).
+    neg, ids = jax.lax.optimization_barrier(jax.lax.top_k(neg_d2, k))
     return -neg_d2, -neg, ids
 
 
@@ -97,12 +100,13 @@ def observe(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, b: 
             n_candidates: int = 25, exact: bool = False) -> tuple[jax.Array, NoveltyMemory]:
     """`reward` then `insert` of the reached `state`, sharing one neighbour search: (r_i, new memory)."""
     s = jnp.asarray(state, jnp.float32)
-    d2, near_d2, _ = _nearest(memory, option, s, k)
+    d2, near_d2, ids = _nearest(memory, option, s, k)
     r = _reward_from(near_d2, b)
     # Make the writes depend on r (r <= 0 always, so this adds 0) so that XLA orders the reads before the
     # in-place writes instead of copying the memory (see prediction_error.observe).
     option_w = jnp.asarray(option, jnp.int32) + (r > 1.0).astype(jnp.int32)
-    return r, _insert(memory, option, option_w, s, d2, key, n_candidates, exact)
+    top = (near_d2, ids) if k >= 2 else None
+    return r, _insert(memory, option, option_w, s, d2, key, n_candidates, exact, top)
 
 
 def eviction_candidates(key: jax.Array, n_candidates: int, capacity: int) -> jax.Array:
@@ -121,10 +125,11 @@ def eviction_candidates(key: jax.Array, n_candidates: int, capacity: int) -> jax
     return jnp.minimum(jnp.floor(u * capacity).astype(jnp.int32), capacity - 1)
 
 
-def _insert(memory, option, option_w, s, d2, key, n_candidates, exact) -> NoveltyMemory:
-    """Write s into `option`'s memory, given d2 (C,): squared distances to every slot, inf where invalid.
-    (Reading the new state's nearest neighbour off the reward's top-k instead of the argmin below made XLA copy
-    the whole memory every step: measured 25x slower.)"""
+def _insert(memory, option, option_w, s, d2, key, n_candidates, exact, top=None) -> NoveltyMemory:
+    """Write s into `option`'s memory, given d2 (C,): squared distances to every slot, inf where invalid, and
+    optionally `top` = (distances (k,), slots (k,)) of the k ≥ 2 nearest in top_k order (ascending distance, ties
+    to the lower slot), from which the new state's nearest neighbour other than the slot it goes to is read
+    instead of a search over all C slots (same answer: the first of the two nearest that is not that slot)."""
     cap = memory.capacity
     idx = jnp.arange(cap)
     count = memory.count[option]
@@ -146,9 +151,15 @@ def _insert(memory, option, option_w, s, d2, key, n_candidates, exact) -> Novelt
 
     others = valid & (idx != slot)
     # The new state's nearest stored neighbour other than the slot it goes to.
-    d2_others = jnp.where(others, d2, jnp.inf)
-    own = ops.argmin(d2_others)
-    own_d2 = d2_others[own]
+    if top is None:
+        d2_others = jnp.where(others, d2, jnp.inf)
+        own = ops.argmin(d2_others)
+        own_d2 = d2_others[own]
+    else:
+        near_d2, near_ids = top
+        first_is_slot = near_ids[0] == slot
+        own = jnp.where(first_is_slot, near_ids[1], near_ids[0])
+        own_d2 = jnp.where(first_is_slot, near_d2[1], near_d2[0])  # inf when fewer than 2 others are stored
     new_nn = jnp.minimum(own_d2, d2[slot])  # over all stored states, the candidate in `slot` included
     keep = ~(full & (new_nn <= cand_nn[best]))
 
