@@ -11,6 +11,14 @@ better or worse?
 
     python experiments/skill_check.py <snapshot> --seeds 0 1 2 --practice 30 [--option-gamma 0.999]
 
+With `--oracle N` it instead runs N episodes of every task under a hand-made task policy over the frozen skills:
+at each choice it takes a skill toward the target valley (for a diagonal task, one toward a valley next to it),
+and in the target valley a random one of the skills available there; no learning. Episodes start at rest in the
+start floor and end as the tasks do (target floor, speed <= 0.03) or after 10^4 steps. This bounds what a task
+policy over these skills can do, apart from a smarter choice in the target valley.
+
+    python experiments/skill_check.py <snapshot> --seeds 0 1 2 --oracle 20
+
 A diagnostic for the task phase (docs/tasks.md): a skill that does not leave its valley from rest cannot help a task
 that starts there.
 """
@@ -80,9 +88,12 @@ def main(argv=None):
     ap.add_argument("--epsilon", type=float, default=0.01)
     ap.add_argument("--practice", type=int, default=0, help="executions per skill while learning (0: no learning)")
     ap.add_argument("--option-gamma", type=float, default=None, help="discount while practising (default 0.99)")
+    ap.add_argument("--oracle", type=int, default=0, help="episodes per task under the hand-made task policy")
     args = ap.parse_args(argv)
-    if args.trials < 1 or args.max_steps < 1 or args.practice < 0:
-        ap.error("--trials and --max-steps must be positive, --practice >= 0")
+    if args.trials < 1 or args.max_steps < 1 or args.practice < 0 or args.oracle < 0:
+        ap.error("--trials and --max-steps must be positive, --practice and --oracle >= 0")
+    if args.oracle and args.practice:
+        ap.error("--oracle and --practice are separate modes")
     cfg = T.TaskConfig()
     try:  # the skills' discount, validated by the rule the agents use
         gamma = options.discount(cfg.options.replace(gamma=args.option_gamma), cfg.qlearning.gamma)
@@ -91,7 +102,6 @@ def main(argv=None):
     snap = T.read_snapshot(args.snapshot)
     env = MultiValley(cfg.n_valleys)
     params = env.default_params
-    low, high = env.bounds
     rng = np.random.default_rng(0)
 
     def one_cmac(off, w, o):  # skill o's coding alone: the loops then carry one coding's weights, not all
@@ -104,6 +114,11 @@ def main(argv=None):
     train = jax.jit(lambda table, off, w, o, pos, keys: practise(
         env, params, table, *one_cmac(off, w, o), o, pos, keys, args.max_steps, args.epsilon, gamma, cfg.options,
         cfg.qlearning.lr))
+    oracle = jax.jit(jax.vmap(
+        lambda table, full, w, voc, task, key: T.navigation_episode(env, params, table, full, w, voc, task, key,
+                                                                    args.epsilon),
+        in_axes=(None, None, None, None, 0, 0)))
+    oracle_tally = []
     n = args.practice or args.trials
     blocks = [(b, min(b + max(n // 6, 1), n)) for b in range(0, n, max(n // 6, 1))]
     practised = []  # per skill: success per block
@@ -111,12 +126,20 @@ def main(argv=None):
     for seed in args.seeds:
         sk = T.stack_skills([T.skills_from_snapshot(snap, seed, cfg)])
         table = jax.tree.map(lambda x: x[0], sk.table)
-        valid = np.asarray(table.node_valid)
-        nodes = np.asarray(table.nodes)[valid]
-        node_valley = np.asarray(env.valley_index(jnp.asarray(low[:2] + nodes[:, :2] * (high[:2] - low[:2]))))
-        node_cluster = np.asarray(table.node_cluster)[valid]
-        valley_of = {int(c): int(np.bincount(node_valley[node_cluster == c]).argmax()) for c in np.unique(node_cluster)}
+        voc = T.cluster_valleys(env, table)
+        valley_of = {c: int(v) for c, v in enumerate(voc) if v >= 0}
         print(f"development seed {seed}: cluster -> valley {valley_of}")
+        if args.oracle:
+            full = cmac.CMACParams(jnp.asarray(sk.option_offsets[0]), cfg.options.resolutions, cfg.options.n_tilings)
+            tasks = jnp.repeat(jnp.arange(env.n_tasks), args.oracle)
+            keys = jax.random.split(jax.random.PRNGKey(seed), tasks.shape[0])
+            t, ok, arr = (np.asarray(x).reshape(env.n_tasks, args.oracle)
+                          for x in oracle(table, full, sk.option_w[0], jnp.asarray(voc), tasks, keys))
+            oracle_tally.append((t, ok, arr))
+            print("  oracle, per task: mean steps (solved share; mean steps to enter the target valley) " + " ".join(
+                f"{int(env.tasks[i, 0])}->{int(env.tasks[i, 1])}:{t[i].mean():.0f}({ok[i].mean():.2f};"
+                f"{arr[i].mean():.0f})" for i in range(env.n_tasks)), flush=True)
+            continue
         for o in np.flatnonzero(np.asarray(table.option_valid)):
             if o == options.EXPLORATION:
                 continue
@@ -140,6 +163,13 @@ def main(argv=None):
                   f"not out after {args.max_steps}: {np.mean(t >= args.max_steps):.2f}", flush=True)
             tally.append((valley_of[src] != valley_of[dst], np.mean(out == options.SUCCESS),
                           np.mean(t >= args.max_steps)))
+    if oracle_tally:
+        t, ok, arr = (np.stack([x[i] for x in oracle_tally]) for i in range(3))
+        print(f"oracle over {len(oracle_tally)} seeds x {env.n_tasks} tasks x {args.oracle} episodes: mean "
+              f"{t.mean():.0f} steps per episode (median {np.median(t):.0f}), solved {ok.mean():.2f}; target valley "
+              f"entered after {arr.mean():.0f} steps on average (median {np.median(arr):.0f}; never in "
+              f"{np.mean(arr >= params.max_steps_in_episode):.2f} of the episodes); mean steps per seed "
+              + " ".join(f"{x:.0f}" for x in t.mean(axis=(1, 2))))
     if practised:
         print(f"practice (gamma {gamma}): mean success per block over {len(practised)} skills between two valleys: "
               + " ".join(f"{x:.2f}" for x in np.mean(practised, axis=0)))

@@ -268,6 +268,51 @@ def test_from_a_development_snapshot(tmp_path):
     assert np.all((res.steps_per_episode >= 1) & (res.steps_per_episode <= 200))
 
 
+# ------------------------------------------------------------------------------------------------ navigation
+def _lane_table(snap):
+    table, _, _ = T.skills_from_snapshot(snap, 0, T.TaskConfig())
+    return T.SkillTable(**{k: jnp.asarray(v) for k, v in table.items()})
+
+
+def test_cluster_valleys_of_the_handmade_table():
+    # there the clusters are the valleys
+    np.testing.assert_array_equal(T.cluster_valleys(ENV, _lane_table(handmade_snapshot(1))), [0, 1, 2, 3])
+
+
+@pytest.mark.parametrize("skills", [ADJACENT, [(0, 1), (1, 3), (3, 2)], [(0, 1), (0, 3), (1, 0)]])
+def test_navigation_choice_heads_for_the_target(skills):
+    table = _lane_table(handmade_snapshot(1, skills=skills))
+    voc = jnp.arange(4, dtype=jnp.int32)
+    choose = jax.jit(lambda c, t, u: T.navigation_choice(ENV, table, voc, c, t, u))
+    rng = np.random.default_rng(0)
+    for here in range(4):
+        for target in range(4):
+            own = [k + 1 for k, (a, _) in enumerate(skills) if a == here]
+            picks = {int(choose(here, target, jnp.asarray(rng.random(12), jnp.float32))) for _ in range(20)}
+            if not own:
+                assert picks == {0}  # no skill here: exploration, i.e. random actions
+                continue
+            dst = {k: skills[k - 1][1] for k in own}
+            hops = {k: abs(dst[k] % 2 - target % 2) + abs(dst[k] // 2 - target // 2) for k in own}
+            want = set(own) if here == target else {k for k in own if hops[k] == min(hops.values())}
+            assert picks == want, (here, target, picks, want)  # every tied skill gets picked in 20 draws
+
+
+def test_navigation_episode_follows_the_task_protocol():
+    snap = handmade_snapshot(1)
+    table = _lane_table(snap)
+    cfg = T.TaskConfig()
+    p = cmac.CMACParams(jnp.asarray(snap["option_offsets"][0]), cfg.options.resolutions, cfg.options.n_tilings)
+    params = EnvParams(max_steps_in_episode=1_500)
+    f = jax.jit(jax.vmap(lambda t, k: T.navigation_episode(ENV, params, table, p, jnp.asarray(snap["option_w"][0]),
+                                                          jnp.arange(4, dtype=jnp.int32), t, k)))
+    tasks = jnp.repeat(jnp.arange(ENV.n_tasks), 3)
+    steps, solved, arrived = (np.asarray(x) for x in f(tasks, jax.random.split(jax.random.PRNGKey(0), len(tasks))))
+    assert np.all((steps >= 1) & (steps <= 1_500))
+    np.testing.assert_array_equal(solved, steps < 1_500)
+    assert np.all(arrived <= steps) and np.all(arrived[solved] >= 1)  # the car starts outside the target valley
+
+
 # ------------------------------------------------------------------------------------------------ reference
 def test_controller_solves_every_task_faster_than_a_random_walk():
     env = MultiValley(2)

@@ -580,3 +580,70 @@ def estimate_optimal_steps(
     per_task = mean[best, np.arange(env.n_tasks)]
     return {"per_task": per_task, "mean": float(per_task.mean()),
             "brake_speed": np.asarray(brake_speeds)[best], "all": mean}
+
+
+# ----------------------------------------------------------------------------------------------- navigation baseline
+def cluster_valleys(env: MultiValley, table: SkillTable) -> np.ndarray:
+    """Host side: the valley of each cluster of one lane's table (majority of its nodes; −1 for a cluster id
+    without nodes): (max cluster + 1,) int32."""
+    valid = np.asarray(table.node_valid)
+    nodes = np.asarray(table.nodes)[valid]
+    low, high = env.bounds
+    node_valley = np.asarray(env.valley_index(low[:2] + nodes[:, :2] * (high[:2] - low[:2])))
+    node_cluster = np.asarray(table.node_cluster)[valid]
+    out = np.full(int(node_cluster.max(initial=-1)) + 1, -1, np.int32)
+    for c in np.unique(node_cluster):
+        out[c] = np.bincount(node_valley[node_cluster == c]).argmax()
+    return out
+
+
+def navigation_choice(env: MultiValley, table: SkillTable, valley_of_cluster: jax.Array, cluster: jax.Array,
+                      target: jax.Array, u: jax.Array) -> jax.Array:
+    """The hand-made task policy's choice in `cluster` for target valley `target`: () int32 option slot.
+
+    Outside the target valley, an available skill whose target valley is fewest grid steps from `target` (for a
+    diagonal task, either neighbour); in the target valley, any available skill; ties at random from `u` (O,)
+    uniforms. EXPLORATION (slot 0) when no skill is available there (the caller then acts at random)."""
+    n = env.n_valleys
+    ncl = valley_of_cluster.shape[0]
+    dst = jnp.where(table.option_valid, valley_of_cluster[jnp.clip(table.option_dst, 0, ncl - 1)], -1)
+    hops = jnp.abs(dst % n - target % n) + jnp.abs(dst // n - target // n)
+    here = valley_of_cluster[jnp.clip(cluster, 0, ncl - 1)]
+    avail = options.available_in_cluster(table, cluster).at[options.EXPLORATION].set(False)
+    score = jnp.where(here == target, 0, hops) + 0.5 * u
+    pick = jnp.argmin(jnp.where(avail, score, jnp.inf)).astype(jnp.int32)
+    return jnp.where(jnp.any(avail), pick, jnp.int32(options.EXPLORATION))
+
+
+def navigation_episode(env: MultiValley, params: EnvParams, skills_table: SkillTable, option_cmac: cmac.CMACParams,
+                       option_w: jax.Array, valley_of_cluster: jax.Array, task, key: jax.Array,
+                       epsilon: float = 0.01) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One episode of `task` from rest in its start floor under `navigation_choice` over frozen skills (ε-greedy on
+    their values, no learning; a choice ends when its skill leaves its source cluster; random actions where no skill
+    is available): (steps, solved, steps until the car first entered the target valley at any speed; the cap if
+    never). A diagnostic of what the skills allow a simple task policy (docs/tasks.md), not part of Fig. 7."""
+    table = skills_table
+    target = jnp.asarray(env.tasks)[task, 1]
+    _, st = env.reset(key, params, task)
+    s = scale(env.get_obs(st), env.bounds)
+    cap = params.max_steps_in_episode
+
+    def body(c):
+        st, s, opt, t, _, k, arrived = c
+        arrived = jnp.where((arrived < 0) & (env.valley_index(st.position) == target), t, arrived)
+        k, k_u, k_a = jax.random.split(k, 3)
+        u = jax.random.uniform(k_u, (table.option_valid.shape[0] + env.n_actions + 2,))
+        cl = options.nearest_cluster(table, s)
+        need = (opt == options.EXPLORATION) | (cl != table.option_src[opt])
+        opt = jnp.where(need, navigation_choice(env, table, valley_of_cluster, cl, target,
+                                                u[: table.option_valid.shape[0]]), opt)
+        a_skill = qlearning.epsilon_greedy_u(u[-(env.n_actions + 2):-1], cmac.q_values(option_cmac, option_w, s, opt),
+                                             epsilon)
+        a = jnp.where(opt == options.EXPLORATION, qlearning.uniform_int(u[-1], env.n_actions), a_skill)
+        obs, st, _, terminated, truncated, _ = env.step(k_a, st, a, params)
+        return st, scale(obs, env.bounds), opt, t + 1, terminated | truncated, k, arrived
+
+    init = (st, s, jnp.int32(options.EXPLORATION), jnp.int32(0), jnp.asarray(False), key, jnp.int32(-1))
+    _, _, _, t, _, _, arrived = jax.lax.while_loop(lambda c: ~c[4], body, init)
+    solved = t < cap
+    return t, solved, jnp.where(arrived < 0, jnp.where(solved, t, cap), arrived)
