@@ -6,8 +6,10 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
     python experiments/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
 
 Development snapshots come from imrl_jax.agents.development.run_or_load (cached under --runs); each task-phase run
-is cached under --out/<setting>/. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements
-beside the measured numbers.
+is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
+--out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
+from there. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured
+numbers.
 """
 
 from __future__ import annotations
@@ -160,7 +162,10 @@ def main(argv=None):
             results[labels[k]] = load_same_config(out / labels[k], tcfg)
     groups = [todo] if args.batch == "all" and todo else [[k] for k in todo]
     for group in groups:
-        runs = T.run_tasks_batch(tcfg, [(snapshots[k], seeds, seeds) for k in group], [labels[k] for k in group])
+        names = [labels[k] for k in group]
+        # An interrupted call continues from this file when the same command is run again.
+        runs = T.run_tasks_batch(tcfg, [(snapshots[k], seeds, seeds) for k in group], names,
+                                 checkpoint=out / f"checkpoint_{'+'.join(names)}.pkl")
         for k, r in zip(group, runs, strict=True):
             r.save(out / labels[k])
             results[labels[k]] = r
@@ -169,7 +174,8 @@ def main(argv=None):
     if not args.no_flat:
         t0 = time.perf_counter()
         fcfg = with_overrides(FlatConfig(n_episodes=args.episodes, env=env), args.flat_set)
-        results["flat"], _ = cached(out / "flat", lambda: run_flat(fcfg, seeds), fcfg)
+        results["flat"], _ = cached(out / "flat", lambda: run_flat(fcfg, seeds, checkpoint=out / "checkpoint_flat.pkl"),
+                                    fcfg)
         timings["flat_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -241,6 +241,59 @@ def test_vmap_gives_the_numbers_of_a_single_lane(two_lanes):
     np.testing.assert_array_equal(both.tasks[1], alone.tasks[0])
 
 
+@pytest.mark.parametrize("agent", ["skills", "flat"])
+def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path, monkeypatch, agent):
+    from imrl_jax.agents import flat as F
+
+    cfg = dataclasses.replace(SMALL, n_episodes=6, chunk_steps=150)
+    fcfg = F.FlatConfig(n_episodes=6, chunk_steps=150, env=cfg.env)
+    ckpt = tmp_path / "checkpoint.pkl"
+
+    def run(**kw):
+        if agent == "flat":
+            return F.run_flat(fcfg, seeds=[0, 1], progress=False, **kw)
+        return T.run_tasks_batch(cfg, [(handmade_snapshot(2), [0, 1], [0, 1])], ["a"], progress=False, **kw)[0]
+
+    whole = run()
+    cls = F.FlatAgent if agent == "flat" else T.TaskAgent
+    real, calls = cls.run_chunk, []
+
+    def dying(self, st, consts):  # the 3rd chunk never returns, as if the process were killed
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(self, st, consts)
+
+    monkeypatch.setattr(cls, "run_chunk", dying)
+    with pytest.raises(KeyboardInterrupt):
+        run(checkpoint=ckpt, checkpoint_every_s=0.0)
+    assert ckpt.exists()
+    after = []
+
+    def counting(self, st, consts):
+        after.append(1)
+        return real(self, st, consts)
+
+    monkeypatch.setattr(cls, "run_chunk", counting)
+    resumed = run(checkpoint=ckpt)
+    assert not ckpt.exists()  # deleted once the run is done
+    assert whole.total_steps > 2 * 150 and resumed.total_steps == whole.total_steps
+    assert len(after) == whole.total_steps // 150 - 2  # it went on from the 2 chunks done, not from the start
+    np.testing.assert_array_equal(resumed.steps_per_episode, whole.steps_per_episode)
+    np.testing.assert_array_equal(resumed.tasks, whole.tasks)
+    # another run refuses the checkpoint of this one
+    with pytest.raises(KeyboardInterrupt):
+        monkeypatch.setattr(cls, "run_chunk", dying)
+        calls.clear()
+        run(checkpoint=ckpt, checkpoint_every_s=0.0)
+    monkeypatch.setattr(cls, "run_chunk", real)
+    with pytest.raises(ValueError, match="another run"):
+        if agent == "flat":
+            F.run_flat(dataclasses.replace(fcfg, n_episodes=7), seeds=[0, 1], progress=False, checkpoint=ckpt)
+        else:
+            T.run_tasks_batch(cfg, [(handmade_snapshot(2), [0, 1], [1, 0])], ["a"], progress=False, checkpoint=ckpt)
+
+
 def test_bad_input_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="snapshot"):
         T.run_tasks(SMALL, tmp_path / "snapshot_10000.npz", seeds=[0], progress=False)

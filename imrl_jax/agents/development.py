@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import pickle
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -566,17 +565,11 @@ CHECKPOINT_FILE = "checkpoint.pkl"
 
 
 def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """Write the run state atomically (a half-written checkpoint never replaces a good one)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(tmp, path)
+    results_io.write_checkpoint(path, state)
 
 
 def _load_checkpoint(path: Path, config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
-    with open(path, "rb") as f:
-        ck = pickle.load(f)
+    ck = results_io.read_checkpoint(path)
     if ck["config"] != config.to_dict() or list(ck["seeds"]) != list(seeds):
         raise ValueError(
             f"{path} belongs to another run (its config or seeds differ from this one); delete it or use another "

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -24,6 +25,7 @@ from imrl_jax.agents.tasks import (
     record_init,
     records_to_arrays,
     run_lanes,
+    run_signature,
     step_cap,
 )
 from imrl_jax.config import to_dict
@@ -115,9 +117,10 @@ class FlatAgent:
         return self._chunk(st, consts)
 
 
-def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = True) -> TaskResults:
+def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = True,
+             checkpoint: str | Path | None = None, checkpoint_every_s: float = 300.0) -> TaskResults:
     """The flat baseline for every seed (vmapped). Returns TaskResults with steps_per_episode
-    (n_seeds, n_episodes)."""
+    (n_seeds, n_episodes). checkpoint: as in `tasks.run_tasks_batch` (an interrupted call continues)."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must not be empty")
@@ -126,7 +129,8 @@ def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = T
     agent = FlatAgent(config)
     carry = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
     carry, steps, timings = run_lanes(agent.run_chunk, carry, None, config.n_episodes, config.chunk_steps,
-                                      step_cap(config), progress, "flat")
+                                      step_cap(config), progress, "flat", checkpoint,
+                                      run_signature(config, seeds=seeds), checkpoint_every_s)
     lengths, tasks, solved = records_to_arrays(carry.record)
     return TaskResults(config=config, seeds=seeds, steps_per_episode=lengths, tasks=tasks, solved=solved,
                        total_steps=steps, timings=timings, label="flat")

@@ -36,6 +36,7 @@ the task policy learn to leave such a region. Their values live in the same per-
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -229,32 +230,65 @@ def load_task_results(folder: str | Path, config=None) -> TaskResults:
 
 
 def run_lanes(
-    chunk_fn: Callable, carry, consts, n_episodes: int, chunk_steps: int, cap: int, progress: bool, label: str
+    chunk_fn: Callable, carry, consts, n_episodes: int, chunk_steps: int, cap: int, progress: bool, label: str,
+    checkpoint: str | Path | None = None, signature: dict[str, Any] | None = None, checkpoint_every_s: float = 300.0,
 ):
     """Host loop shared by both agents: call the jitted chunk until every lane has `n_episodes` episodes (or the
     step cap). chunk_fn(carry, consts) -> carry; carry.record is the lanes' EpisodeRecord. Returns
-    (carry, total_steps, timings)."""
+    (carry, total_steps, timings).
+
+    With `checkpoint` (a file path) the lanes' whole state is written there at most every `checkpoint_every_s`
+    seconds, and a call that finds the file continues from it (the chunks are deterministic, so the result equals
+    an uninterrupted run's); `signature` (a JSON-like dict naming the run) must then match the one saved, and the
+    file is deleted when the run finishes."""
     t0 = time.perf_counter()
     timings = {"compile_s": 0.0, "run_s": 0.0}
     steps = 0
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    if ckpt is not None and ckpt.exists():
+        ck = results_io.read_checkpoint(ckpt)
+        leaves, treedef = jax.tree.flatten(carry)
+        if ck.get("signature") != signature or len(ck["leaves"]) != len(leaves) or any(
+                np.shape(a) != np.shape(b) for a, b in zip(ck["leaves"], leaves, strict=True)):
+            raise ValueError(f"{ckpt} belongs to another run (its signature or lane state differs from this one); "
+                             "delete it or use another output folder")
+        carry = jax.tree.unflatten(treedef, [jnp.asarray(x, dtype=y.dtype)
+                                             for x, y in zip(ck["leaves"], leaves, strict=True)])
+        steps, timings = int(ck["steps"]), dict(ck["timings"])
+        if progress:
+            print(f"[{label}] resumed from {ckpt} at step {steps}", flush=True)
+    saved = time.perf_counter()
+    resumed_at, before = steps, timings.pop("total_s_before", 0.0)
     while steps < cap:
         tc = time.perf_counter()
         carry = chunk_fn(carry, consts)
         counts = np.asarray(jax.device_get(carry.record.count))
-        timings["compile_s" if steps == 0 else "run_s"] += time.perf_counter() - tc
+        timings["compile_s" if steps == resumed_at else "run_s"] += time.perf_counter() - tc
         steps += chunk_steps
         if progress:
             print(f"[{label}] step {steps:>9d}  episodes min {counts.min():5d} mean {counts.mean():7.1f} "
                   f"of {n_episodes}  ({time.perf_counter() - t0:6.1f} s)", flush=True)
         if counts.min() >= n_episodes:
             break
-    timings["total_s"] = time.perf_counter() - t0
+        if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s:
+            so_far = dict(timings, total_s_before=before + time.perf_counter() - t0)
+            results_io.write_checkpoint(ckpt, {"signature": signature, "steps": steps, "timings": so_far,
+                                               "leaves": [np.asarray(x) for x in jax.tree.leaves(carry)]})
+            saved = time.perf_counter()
+    timings["total_s"] = before + time.perf_counter() - t0
     n_lanes = int(np.asarray(carry.record.count).shape[0])
     timings["lane_steps_per_s"] = n_lanes * steps / max(timings["total_s"], 1e-9)
     timings["steps_per_s_after_compile"] = (
         n_lanes * (steps - chunk_steps) / timings["run_s"] if timings["run_s"] > 0 else float("nan")
     )
+    if ckpt is not None and ckpt.exists():
+        ckpt.unlink()
     return carry, steps, timings
+
+
+def run_signature(config, **parts) -> dict[str, Any]:
+    """What identifies a run for its checkpoint: the config and `parts`, as plain JSON data."""
+    return json.loads(json.dumps({"config": config.to_dict(), **parts}, default=str, sort_keys=True))
 
 
 def records_to_arrays(rec: EpisodeRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -470,11 +504,15 @@ def run_tasks_batch(
     sources: Sequence[tuple[str | Path | dict, Sequence[int], Sequence[int]]],
     labels: Sequence[str] | None = None,
     progress: bool = True,
+    checkpoint: str | Path | None = None,
+    checkpoint_every_s: float = 300.0,
 ) -> list[TaskResults]:
     """Several task-phase runs in one vmapped call (all their lanes advance together).
 
     sources: per run (snapshot, seeds, snapshot_indices): lane k of a run uses development seed
     snapshot_indices[k] of the snapshot and the RNG seed seeds[k]. Returns one TaskResults per run.
+    checkpoint: a file to keep the lanes' state in while running, so that an interrupted call started again with
+    the same arguments continues where it was (`run_lanes`).
     """
     if not sources:
         raise ValueError("sources must not be empty")
@@ -492,8 +530,11 @@ def run_tasks_batch(
     skills = stack_skills(parts)
     agent = TaskAgent(config, int(skills.option_w.shape[1]))
     carry = jax.vmap(agent.init)(jnp.stack(keys), skills)
+    signature = run_signature(config, labels=labels, sources=[
+        [src if isinstance(src, str | Path) else "dict", se, ix] for src, se, ix in sources])
     carry, steps, timings = run_lanes(agent.run_chunk, carry, skills, config.n_episodes, config.chunk_steps,
-                                      step_cap(config), progress, "tasks " + "+".join(labels))
+                                      step_cap(config), progress, "tasks " + "+".join(labels), checkpoint, signature,
+                                      checkpoint_every_s)
     lengths, tasks, solved = records_to_arrays(carry.record)
     out, start = [], 0
     for seeds, lab in zip(sizes, labels, strict=True):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import platform
 import subprocess
 import tempfile
@@ -52,6 +53,17 @@ def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def read_json(path: str | os.PathLike) -> Any:
     return json.loads(Path(path).read_text())
+
+
+def write_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
+    """Pickle a run's state atomically (a half-written checkpoint never replaces a good one). Checkpoints are
+    this code's own files, read back only by it; results stay plain data."""
+    _atomic_write(Path(path), lambda fh: pickle.dump(state, fh, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    with open(path, "rb") as fh:
+        return pickle.load(fh)
 
 
 def git_revision() -> str:
