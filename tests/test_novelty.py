@@ -160,18 +160,20 @@ def test_observe_equals_reward_then_insert(k, grid):
     mem = novelty.init(2, 12, 3)
     rng = np.random.default_rng(5)
     observe = jax.jit(novelty.observe, static_argnames="k")
+    reward = jax.jit(novelty.reward, static_argnames="k")
+    insert = jax.jit(novelty.insert)
     ties = 0
     for i in range(40):
         s = jnp.asarray(rng.integers(3, size=3) * 0.5 if grid else rng.random(3), jnp.float32)
         key = jax.random.key(i)
         r, m2 = observe(mem, 1, s, key, k=k)
-        assert float(r) == pytest.approx(float(novelty.reward(mem, 1, s, k=k)), rel=1e-6, abs=1e-7)
-        m1 = novelty.insert(mem, 1, s, key)
+        assert float(r) == pytest.approx(float(reward(mem, 1, s, k=k)), rel=1e-6, abs=1e-7)
+        m1 = insert(mem, 1, s, key)
         for a, b in zip(jax.tree.leaves(m1), jax.tree.leaves(m2), strict=True):
-            # slots exactly; distances to float32 rounding (eager and jitted code may round differently)
+            # slots exactly; distances to float32 rounding (two compiled programs may round differently)
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
             assert np.issubdtype(np.asarray(a).dtype, np.floating) or np.array_equal(np.asarray(a), np.asarray(b))
-        d2 = np.asarray(((mem.states[1].T[: int(mem.count[1])] - s) ** 2).sum(1))
+        d2 = ((np.asarray(mem.states[1]).T[: int(mem.count[1])] - np.asarray(s)) ** 2).sum(1)
         ties += int(len(d2) > 1 and np.sort(d2)[0] == np.sort(d2)[1])
         mem = m2
     assert int(mem.count[1]) == 12  # the eviction branch ran

@@ -1,0 +1,131 @@
+"""The "flat" octopus learner of Fig. 10: one tanh-linear policy over the scaled 98-D state, its 297 weights evolved
+by the paper's (16+40)-ES, on the reaching task for a target (A, B or C). The paper's baseline for the skill agent:
+"a monolithic agent which learns a flat global policy with the same parametrization as the skill policies"
+(§4.2.3). The skill agent itself (octopus developmental period) is not built yet.
+
+    .venv/bin/python experiments/octopus_flat_es.py [--targets A B C] [--generations 40] [--max-steps 200]
+        [--seeds 0 1 2] [--out results/octopus_flat_es] [--quick]
+
+Each child is evaluated on one episode: the arm starts from the same rest state and the dynamics are deterministic,
+so repeated evaluations would give the same return (the paper evaluates each skill 10 times because skills start
+from varying states). Return = −0.01 per step, +100 on reaching the target (episode ends), at most --max-steps
+steps (the paper: 1 000). Writes learning curves (best parent's return and mean child return against episodes) as
+PNG and JSON, one line per generation while running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import matplotlib  # noqa: E402
+import numpy as np  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from imrl_jax.analysis.results import mean_sem, write_json  # noqa: E402
+from imrl_jax.envs.octopus import TARGETS, OctopusArm  # noqa: E402
+from imrl_jax.envs.scaling import scale  # noqa: E402
+from imrl_jax.learn import es, linear  # noqa: E402
+
+
+def episode_return(env: OctopusArm, params, theta: jax.Array, max_steps: int) -> tuple[jax.Array, jax.Array]:
+    """Return and length of one episode of the tanh-linear policy `theta` from the rest state (fixed-length scan;
+    steps after the end are masked)."""
+    _, st = env.reset(jax.random.PRNGKey(0), params)
+
+    def body(c, _):
+        st, ret, done, n = c
+        a = linear.policy(theta, scale(env.get_obs(st), env.bounds))
+        _, st2, r, term, trunc, _ = env.step(jax.random.PRNGKey(0), st, a, params)
+        st = jax.tree.map(lambda new, old: jnp.where(done, old, new), st2, st)
+        ret = ret + jnp.where(done, 0.0, r)
+        n = n + (~done).astype(jnp.int32)
+        return (st, ret, done | term | trunc, n), None
+
+    (_, ret, _, n), _ = jax.lax.scan(body, (st, jnp.float32(0.0), jnp.asarray(False), jnp.int32(0)), None,
+                                     length=max_steps)
+    return ret, n
+
+
+def run_target(env, name, args, esp, n_params, ax) -> dict:
+    """Evolve the flat policy for target `name` on every seed at once (vmapped); plot and return its curves."""
+    params = env.task_params(name).replace(max_steps_in_episode=args.max_steps)
+    evaluate = jax.jit(jax.vmap(jax.vmap(lambda th: episode_return(env, params, th, args.max_steps))))
+    ask = jax.jit(jax.vmap(lambda k, st: es.ask(k, st, esp)))
+    tell = jax.jit(jax.vmap(lambda x, f, st: es.tell(x, f, st, esp)))
+    fold = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
+    keys = jnp.stack([jax.random.PRNGKey(seed) for seed in args.seeds])
+    states = jax.vmap(lambda k: es.init(k, jnp.zeros(n_params), esp))(keys)
+    best, mean_child, lengths = [], [], []
+    t0 = time.perf_counter()
+    for g in range(args.generations):
+        x, states = ask(fold(keys, g), states)
+        ret, n = evaluate(x)
+        states = tell(x, ret, states)
+        best.append(np.asarray(states.fitness[:, 0]))
+        mean_child.append(np.asarray(ret.mean(axis=1)))
+        lengths.append(np.asarray(n.min(axis=1)))
+        print(f"[{name}] generation {g + 1:3d}: best return per seed {np.round(best[-1], 2)}, shortest episode "
+              f"{lengths[-1]} steps, sigma {np.round(np.asarray(states.sigma), 3)} "
+              f"({time.perf_counter() - t0:.1f} s)", flush=True)
+    best, mean_child = np.stack(best, 1), np.stack(mean_child, 1)  # (seeds, generations)
+    episodes = (np.arange(args.generations) + 1) * esp.lam
+    for y, lab in ((best, "best parent"), (mean_child, "mean child")):
+        m, se = mean_sem(y)
+        ax.plot(episodes, m, label=lab)
+        ax.fill_between(episodes, m - se, m + se, alpha=0.25)
+    ax.set(title=f"target {name}", xlabel="episodes evaluated", ylabel="return")
+    ax.legend(fontsize=8)
+    reached = best[:, -1] > 0
+    res = {"best_return": best[:, -1].tolist(), "reached": reached.tolist(),
+           "shortest_episode": np.stack(lengths, 1)[:, -1].tolist(), "episodes": int(episodes[-1]),
+           "wall_s": time.perf_counter() - t0, "best_curve": best.tolist(), "mean_child_curve": mean_child.tolist()}
+    print(f"[{name}] reached by {reached.sum()} of {len(args.seeds)} seeds after {episodes[-1]} episodes; "
+          f"shortest episode {res['shortest_episode']} steps", flush=True)
+    return res
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--targets", nargs="+", default=["A", "B", "C"], choices=sorted(TARGETS))
+    ap.add_argument("--generations", type=int, default=40)
+    ap.add_argument("--max-steps", type=int, default=200)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--out", default="results/octopus_flat_es")
+    ap.add_argument("--quick", action="store_true", help="smoke run: target A, 3 generations, 30 steps, 1 seed")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.targets, args.generations, args.max_steps, args.seeds = ["A"], 3, 30, [0]
+    if args.generations < 1 or args.max_steps < 1 or not args.seeds:
+        ap.error("--generations and --max-steps must be positive and --seeds non-empty")
+    out = Path(args.out + ("_quick" if args.quick else ""))
+    env = OctopusArm()
+    esp = es.ESParams()
+    n_params = linear.n_policy_params(env.obs_dim, env.action_dim)
+    print(f"flat tanh-linear policy: {n_params} weights, ({esp.mu}+{esp.lam})-ES, {args.generations} generations, "
+          f"episodes of at most {args.max_steps} steps", flush=True)
+    summary, t_all = {}, time.perf_counter()
+    fig, axes = plt.subplots(1, len(args.targets), figsize=(4.5 * len(args.targets), 3.4), squeeze=False)
+    for ax, name in zip(axes[0], args.targets, strict=True):
+        summary[name] = run_target(env, name, args, esp, n_params, ax)
+    fig.suptitle("octopus, flat tanh-linear policy by (16+40)-ES (mean ± SEM over seeds)", fontsize=9)
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "octopus_flat_es.png", dpi=120)
+    write_json(out / "summary.json", {"args": vars(args), "targets": summary,
+                                      "wall_s": time.perf_counter() - t_all})
+    print(f"wrote {out / 'octopus_flat_es.png'} and {out / 'summary.json'} ({time.perf_counter() - t_all:.0f} s)")
+    return summary
+
+
+if __name__ == "__main__":
+    json.dumps(main())
