@@ -59,7 +59,13 @@ def episode_return(env: OctopusArm, params, theta: jax.Array, max_steps: int) ->
 def run_target(env, name, args, esp, n_params, ax) -> dict:
     """Evolve the flat policy for target `name` on every seed at once (vmapped); plot and return its curves."""
     params = env.task_params(name).replace(max_steps_in_episode=args.max_steps)
-    evaluate = jax.jit(jax.vmap(jax.vmap(lambda th: episode_return(env, params, th, args.max_steps))))
+    # One flat vmap over seeds x children (the integrator batches arms; a nested vmap was ~30x slower).
+    flat_eval = jax.jit(jax.vmap(lambda th, p: episode_return(env, p, th, args.max_steps), in_axes=(0, None)))
+
+    def evaluate(x):
+        ret, n = flat_eval(x.reshape(-1, x.shape[-1]), params)
+        return ret.reshape(x.shape[:2]), n.reshape(x.shape[:2])
+
     ask = jax.jit(jax.vmap(lambda k, st: es.ask(k, st, esp)))
     tell = jax.jit(jax.vmap(lambda x, f, st: es.tell(x, f, st, esp)))
     fold = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
@@ -74,8 +80,8 @@ def run_target(env, name, args, esp, n_params, ax) -> dict:
         best.append(np.asarray(states.fitness[:, 0]))
         mean_child.append(np.asarray(ret.mean(axis=1)))
         lengths.append(np.asarray(n.min(axis=1)))
-        print(f"[{name}] generation {g + 1:3d}: best return per seed {np.round(best[-1], 2)}, shortest episode "
-              f"{lengths[-1]} steps, sigma {np.round(np.asarray(states.sigma), 3)} "
+        print(f"[{name}] generation {g + 1:3d}: best return per seed {np.round(best[-1], 2)}, shortest child "
+              f"episode {lengths[-1]} steps, sigma {np.round(np.asarray(states.sigma), 3)} "
               f"({time.perf_counter() - t0:.1f} s)", flush=True)
     best, mean_child = np.stack(best, 1), np.stack(mean_child, 1)  # (seeds, generations)
     episodes = (np.arange(args.generations) + 1) * esp.lam
@@ -86,11 +92,15 @@ def run_target(env, name, args, esp, n_params, ax) -> dict:
     ax.set(title=f"target {name}", xlabel="episodes evaluated", ylabel="return")
     ax.legend(fontsize=8)
     reached = best[:, -1] > 0
-    res = {"best_return": best[:, -1].tolist(), "reached": reached.tolist(),
+    # the best parent's episode length, from its return: −0.01 per step, the last step +100 instead
+    steps_best = np.where(reached, np.round((params.target_reward - best[:, -1]) / -params.step_reward) + 1, np.nan)
+    res = {"best_return": best[:, -1].tolist(), "reached": reached.tolist(), "best_steps": steps_best.tolist(),
+           "first_hit_generation": [int(np.argmax(b > 0)) + 1 if (b > 0).any() else None for b in best],
            "shortest_episode": np.stack(lengths, 1)[:, -1].tolist(), "episodes": int(episodes[-1]),
            "wall_s": time.perf_counter() - t0, "best_curve": best.tolist(), "mean_child_curve": mean_child.tolist()}
-    print(f"[{name}] reached by {reached.sum()} of {len(args.seeds)} seeds after {episodes[-1]} episodes; "
-          f"shortest episode {res['shortest_episode']} steps", flush=True)
+    print(f"[{name}] reached by {reached.sum()} of {len(args.seeds)} seeds after {episodes[-1]} episodes; best "
+          f"policy's steps per seed {res['best_steps']}; first hit in generation {res['first_hit_generation']}",
+          flush=True)
     return res
 
 
@@ -101,6 +111,7 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=200)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--out", default="results/octopus_flat_es")
+    ap.add_argument("--ties-to-parents", action="store_true", help="ES selection ties to the parents (es.ESParams)")
     ap.add_argument("--quick", action="store_true", help="smoke run: target A, 3 generations, 30 steps, 1 seed")
     args = ap.parse_args(argv)
     if args.quick:
@@ -109,7 +120,7 @@ def main(argv=None):
         ap.error("--generations and --max-steps must be positive and --seeds non-empty")
     out = Path(args.out + ("_quick" if args.quick else ""))
     env = OctopusArm()
-    esp = es.ESParams()
+    esp = es.ESParams(ties_to_children=not args.ties_to_parents)
     n_params = linear.n_policy_params(env.obs_dim, env.action_dim)
     print(f"flat tanh-linear policy: {n_params} weights, ({esp.mu}+{esp.lam})-ES, {args.generations} generations, "
           f"episodes of at most {args.max_steps} steps", flush=True)

@@ -8,20 +8,24 @@ import pytest
 from imrl_jax.learn import es
 
 
-def numpy_tell(parents, fit, sigma, x, f, mu, lam, up=1.5, down=0.666, rate=0.2, first=False):
-    """One plus-selection with the 1/5 rule, written out (stable sort: ties to parents, then to lower index)."""
+def numpy_tell(parents, fit, sigma, x, f, mu, lam, up=1.5, down=0.666, rate=0.2, first=False, to_children=True):
+    """One plus-selection with the 1/5 rule, written out (ties to the children or to the parents, then to the lower
+    index)."""
     pool_x = np.concatenate([parents, x])
     pool_f = np.concatenate([fit, np.where(np.isnan(f), -np.inf, f)])
-    order = sorted(range(len(pool_f)), key=lambda i: (-pool_f[i], i))[:mu]
-    share = sum(i >= mu for i in order) / lam
+    is_child = np.arange(mu + lam) >= mu
+    order = sorted(range(mu + lam), key=lambda i: (-pool_f[i], not is_child[i] if to_children else is_child[i], i))
+    order = order[:mu]
+    share = sum(is_child[i] for i in order) / lam
     if not first:
         sigma *= up if share > rate else down if share < rate else 1.0
     return pool_x[order], pool_f[order], sigma
 
 
+@pytest.mark.parametrize("to_children", [True, False])
 @pytest.mark.parametrize("mu,lam", [(16, 40), (3, 5), (4, 2)])
-def test_tell_matches_the_numpy_generation(mu, lam):
-    params = es.ESParams(mu=mu, lam=lam)
+def test_tell_matches_the_numpy_generation(mu, lam, to_children):
+    params = es.ESParams(mu=mu, lam=lam, ties_to_children=to_children)
     rng = np.random.default_rng(0)
     state = es.init(jax.random.PRNGKey(0), jnp.zeros(6), params)
     sigma = float(state.sigma)
@@ -33,7 +37,8 @@ def test_tell_matches_the_numpy_generation(mu, lam):
         f = np.round(rng.normal(size=lam) * 2 + g * 0.3).astype(np.float32)
         if g == 4:
             f[0] = np.nan
-        want = numpy_tell(parents, fit, sigma, np.asarray(x), f, mu, lam, first=not np.all(np.isfinite(fit)))
+        want = numpy_tell(parents, fit, sigma, np.asarray(x), f, mu, lam, first=not np.all(np.isfinite(fit)),
+                          to_children=to_children)
         state = tell(x, jnp.asarray(f), state)
         parents, fit, sigma = want
         np.testing.assert_array_equal(np.asarray(state.parents), parents)
@@ -77,6 +82,17 @@ def test_it_optimises_a_sphere_and_the_step_size_follows():
     for i in range(3):
         alone = jax.jit(run)(keys[i])
         np.testing.assert_array_equal(np.asarray(batched[0].parents[i]), np.asarray(alone[0].parents))
+
+
+def test_on_a_plateau_ties_to_children_widen_the_search():
+    flat = jnp.zeros(40)  # every child as good as every parent
+    for to_children, grows in ((True, True), (False, False)):
+        params = es.ESParams(ties_to_children=to_children)
+        st = es.init(jax.random.PRNGKey(0), jnp.zeros(5), params)
+        for g in range(4):
+            x, st = es.ask(jax.random.PRNGKey(g), st, params)
+            st = es.tell(x, flat, st, params)
+        assert (float(st.sigma) > 1.0) == grows  # 1.5^3 against 0.666^3 after the first generation
 
 
 def test_bad_parameters_and_shapes_are_named():

@@ -308,7 +308,7 @@ class OctopusArm:
         LX, LY, VLX, VLY = ax_(2 * cx - u0x, lx), ax_(2 * cy - u0y, ly), ax_(-vu0x, vlx), ax_(-vu0y, vly)
 
         col = (slice(None),) + (None,) * len(bshape)  # broadcast per-node constants over the batch axes
-        mass = phys["masses"].astype(dtype)[col]
+        mass = jnp.asarray(phys["masses"], dtype)[col]
         width = jnp.asarray(self.rest_width, dtype)[col]
         rest_dor = jnp.asarray(self.rest_dorsal, dtype)[col]
         rest_ven = jnp.asarray(self.rest_ventral, dtype)[col]
@@ -416,7 +416,7 @@ class OctopusArm:
 
     def integrate(self, y: jax.Array, act: jax.Array, phys: dict, n_substeps: int) -> jax.Array:
         """`n_substeps` classic RK4 steps of `phys["h"]` with activations held (one environment step)."""
-        h = phys["h"].astype(y.dtype)
+        h = jnp.asarray(phys["h"], y.dtype)
 
         # The four RK4 stages as an inner loop over one derivative: a quarter of the program to compile, at
         # no measured cost in speed (docs/octopus.md).

@@ -14,7 +14,13 @@ Fitness is maximised. Same shape as evosax: `init(key, x0, params) -> state`, `a
 Decisions [D]: the μ initial parents are x0 + σ₀·N(0, I) with fitness −inf (not evaluated), so the first `tell` keeps
 the best μ children; the step size is left alone while some parent is still unevaluated (with λ ≥ μ, the first
 generation only: its success share says nothing about σ).
-Ties in selection go to the lower index of parents ∪ children, i.e. to a parent over a child of equal fitness.
+Ties in selection go to the children (`ties_to_children`, default): a child as good as a parent replaces it and
+counts as a success of the 1/5 rule, so on a plateau of equal fitness (every episode of a sparse-reward task before
+the first hit) σ grows and the search widens, where ties to the parents make σ collapse. Measured with the flat
+octopus policy (experiments/octopus_flat_es.py, 3 seeds, 40 generations, 100-step episodes): ties to the children
+reached B in 13–15 steps and C on 3 of 3 seeds, ties to the parents B in 18–21 steps and C on 1 of 3 (σ → 0);
+neither reached A. The price: on a plateau σ grows without bound. Among children, and among parents, the lower
+index wins.
 A NaN fitness counts as −inf (never selected): jitted code cannot raise, so check fitness on the host if it may be
 NaN.
 """
@@ -34,6 +40,7 @@ class ESParams:
     success_rate: float = 0.2  # the 1/5 of the rule
     mu: int = struct.field(pytree_node=False, default=16)  # paper §4.2.2: (16+40)-ES
     lam: int = struct.field(pytree_node=False, default=40)
+    ties_to_children: bool = struct.field(pytree_node=False, default=True)  # [D], module docstring
 
     def __post_init__(self):
         if not (isinstance(self.mu, int) and isinstance(self.lam, int) and self.mu >= 1 and self.lam >= 1):
@@ -102,11 +109,17 @@ def tell(x: jax.Array, fitness: jax.Array, state: ESState, params: ESParams = DE
     # −0 becomes +0: top_k orders floats totally (−0 below +0), which would break ties between them (a select,
     # since XLA simplifies f + 0.0 away).
     f = jnp.where(jnp.isnan(f), -jnp.inf, jnp.where(f == 0.0, 0.0, f))
-    pool_f = jnp.concatenate([state.fitness, f])
-    pool_x = jnp.concatenate([state.parents, jnp.asarray(x, jnp.float32)])
-    # top_k orders by fitness, ties to the lower index (a parent before a child); −inf stays last.
-    _, keep = jax.lax.top_k(pool_f, mu)
-    rate = jnp.sum(keep >= mu) / params.lam
+    x = jnp.asarray(x, jnp.float32)
+    # top_k orders by fitness, ties to the lower index of the pool; −inf stays last.
+    if params.ties_to_children:
+        pool_f, pool_x = jnp.concatenate([f, state.fitness]), jnp.concatenate([x, state.parents])
+        _, keep = jax.lax.top_k(pool_f, mu)
+        n_children = jnp.sum(keep < params.lam)
+    else:
+        pool_f, pool_x = jnp.concatenate([state.fitness, f]), jnp.concatenate([state.parents, x])
+        _, keep = jax.lax.top_k(pool_f, mu)
+        n_children = jnp.sum(keep >= mu)
+    rate = n_children / params.lam
     factor = jnp.where(rate > params.success_rate, params.sigma_up,
                        jnp.where(rate < params.success_rate, params.sigma_down, 1.0))
     evaluated = jnp.all(jnp.isfinite(state.fitness))  # no step-size change in the first generation
