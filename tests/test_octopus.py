@@ -275,6 +275,24 @@ def test_vmap_and_jit_equal_single_steps(batch_rollout):
             np.testing.assert_allclose(np.asarray(o), np.stack([x[t] for x in singles]), rtol=0, atol=tol)
 
 
+def test_params_closed_over_in_a_vmapped_step_work():
+    # the parameters as a constant of a scan under nested vmaps, not an argument: the integrator once called
+    # .astype on them, which fails on the scalar literal JAX passes there
+    env = OctopusArm()
+    params = env.task_params("B")
+    _, st = env.reset(KEY, params)
+    acts = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (2, 3, 3)), jnp.float32)
+
+    def rollout(a, p):  # two steps of a held action, inside a scan as in an episode
+        return jax.lax.scan(lambda s, _: (env.step(KEY, s, a, p)[1], None), st, None, length=2)[0].pos
+
+    closed = jax.jit(jax.vmap(jax.vmap(lambda a: rollout(a, params))))(acts)  # nested: seeds x arms
+    passed = jax.jit(jax.vmap(rollout, in_axes=(0, None)))(acts.reshape(6, 3), params).reshape(closed.shape)
+    # two compiled programs round float32 differently; velocities amplify it (see the vmap test below)
+    np.testing.assert_allclose(np.asarray(closed), np.asarray(passed), rtol=0, atol=3e-3)
+    assert np.all(np.isfinite(np.asarray(closed)))
+
+
 def test_developmental_and_time_limit():
     env = ENV36
     with jax.enable_x64(True):
