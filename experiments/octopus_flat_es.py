@@ -16,7 +16,6 @@ PNG and JSON, one line per generation while running.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -139,4 +138,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    json.dumps(main())
+    main()

@@ -536,7 +536,7 @@ def run_development(
             )
         if (ckpt_path is not None and checkpoint_every and steps_done < c.total_steps
                 and steps_done % (-(-checkpoint_every // c.chunk_steps) * c.chunk_steps) == 0):
-            _save_checkpoint(ckpt_path, {
+            results_io.write_checkpoint(ckpt_path, {
                 "config": c.to_dict(), "seeds": seeds, "steps_done": steps_done,
                 "carry": jax.device_get(carry), "tables": jax.device_get(tables),
                 "graphs": [g.to_arrays() for g in graphs], "partitions": partitions, "slots": slots,
@@ -562,10 +562,6 @@ def run_development(
 
 
 CHECKPOINT_FILE = "checkpoint.pkl"
-
-
-def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    results_io.write_checkpoint(path, state)
 
 
 def _load_checkpoint(path: Path, config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
