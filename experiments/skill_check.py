@@ -26,12 +26,16 @@ that starts there.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from imrl_jax.agents import tasks as T
+from imrl_jax.agents.development import DevelopmentConfig
+from imrl_jax.analysis import results as results_io
 from imrl_jax.envs.multivalley import MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, options, qlearning
@@ -95,6 +99,11 @@ def main(argv=None):
     if args.oracle and args.practice:
         ap.error("--oracle and --practice are separate modes")
     cfg = T.TaskConfig()
+    dev_config = Path(args.snapshot).parent / results_io.CONFIG_FILE
+    if dev_config.exists():  # the skills' CMAC layout as the development run had it (e.g. other resolutions)
+        dev = DevelopmentConfig.from_dict(results_io.read_json(dev_config)["config"])
+        cfg = dataclasses.replace(cfg, options=dataclasses.replace(cfg.options, resolutions=dev.options.resolutions,
+                                                                   n_tilings=dev.options.n_tilings))
     try:  # the skills' discount, validated by the rule the agents use
         gamma = options.discount(cfg.options.replace(gamma=args.option_gamma), cfg.qlearning.gamma)
     except ValueError as e:
