@@ -329,7 +329,12 @@ def _lane_table(snap):
 
 def test_cluster_valleys_of_the_handmade_table():
     # there the clusters are the valleys
-    np.testing.assert_array_equal(T.cluster_valleys(ENV, _lane_table(handmade_snapshot(1))), [0, 1, 2, 3])
+    table = _lane_table(handmade_snapshot(1))
+    np.testing.assert_array_equal(T.cluster_valleys(ENV, table), [0, 1, 2, 3])
+    empty = table.replace(node_valid=jnp.zeros_like(table.node_valid))
+    assert T.cluster_valleys(ENV, empty).shape == (0,)
+    with pytest.raises(ValueError, match="no clustered nodes"):
+        T.navigation_choice(ENV, empty, jnp.zeros((0,), jnp.int32), 0, 1, jnp.zeros(12))
 
 
 @pytest.mark.parametrize("skills", [ADJACENT, [(0, 1), (1, 3), (3, 2)], [(0, 1), (0, 3), (1, 0)]])

@@ -647,6 +647,8 @@ def navigation_choice(env: MultiValley, table: SkillTable, valley_of_cluster: ja
     uniforms. EXPLORATION (slot 0) when no skill is available there (the caller then acts at random)."""
     n = env.n_valleys
     ncl = valley_of_cluster.shape[0]
+    if ncl == 0:
+        raise ValueError("valley_of_cluster is empty: the skill table has no clustered nodes (cluster_valleys)")
     dst = jnp.where(table.option_valid, valley_of_cluster[jnp.clip(table.option_dst, 0, ncl - 1)], -1)
     hops = jnp.abs(dst % n - target % n) + jnp.abs(dst // n - target // n)
     here = valley_of_cluster[jnp.clip(cluster, 0, ncl - 1)]
