@@ -14,8 +14,8 @@ better or worse?
 With `--oracle N` it instead runs N episodes of every task under a hand-made task policy over the frozen skills:
 at each choice it takes a skill toward the target valley (for a diagonal task, one toward a valley next to it),
 and in the target valley a random one of the skills available there; no learning. Episodes start at rest in the
-start floor and end as the tasks do (target floor, speed <= 0.03) or after 10^4 steps. This bounds what a task
-policy over these skills can do, apart from a smarter choice in the target valley.
+start floor and end as the tasks do (target floor, speed <= 0.03) or after 10^4 steps. A reference for what a
+simple task policy over these skills achieves, not a bound: a learned task policy can do better (docs/tasks.md).
 
     python experiments/skill_check.py <snapshot> --seeds 0 1 2 --oracle 20
 
