@@ -4,9 +4,13 @@ graph work (IFIGE per chunk, OGAHC per discovery) and the compile time, for each
     python experiments/bench_development.py                         # 10 seeds x 30 000 steps, both motivations
     python experiments/bench_development.py --seeds 10 100 --steps 20000 --motivations novelty
     python experiments/bench_development.py --single-thread     # one XLA intra-op thread (imrl_jax.runtime)
+    python experiments/bench_development.py --processes 2       # seeds split over 2 single-threaded processes
 
 Prints one line per (motivation, seeds): steps/s of the chunks (first chunk excluded: it compiles), IFIGE and
-OGAHC seconds and transitions/s, and the whole wall time.
+OGAHC seconds and transitions/s, and the whole wall time. With --processes P the seeds run in P processes side by
+side, one per core (`run_development(processes=P)`): chunk steps/s is the sum of the parts' rates, the IFIGE and
+OGAHC seconds those of the slowest part, IFIGE tr/s all transitions over that, and the total includes starting the
+processes.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import os
 
 import jax
 
-from imrl_jax.agents.development import DevelopmentConfig, run_development
+from imrl_jax.agents.development import DevelopmentConfig, chunk_rate, run_development
 from imrl_jax.runtime import single_threaded_xla
 
 
@@ -28,6 +32,7 @@ def main(argv=None):
     ap.add_argument("--motivations", nargs="+", default=["novelty", "prediction_error"],
                     choices=["novelty", "prediction_error"])
     ap.add_argument("--single-thread", action="store_true", help="one XLA intra-op thread (imrl_jax.runtime)")
+    ap.add_argument("--processes", type=int, default=1, help="split the seeds over this many processes, one per core")
     args = ap.parse_args(argv)
     if args.single_thread:
         single_threaded_xla()
@@ -39,10 +44,9 @@ def main(argv=None):
         for n in args.seeds:
             cfg = DevelopmentConfig(total_steps=args.steps, motivation=m)
             cfg = dataclasses.replace(cfg, snapshot_steps=(), graph_steps=())
-            res = run_development(cfg, range(n), progress=False)
+            res = run_development(cfg, range(n), progress=False, processes=args.processes)
             t = res.timings
-            timed_steps = n * (args.steps - cfg.chunk_steps)  # the first chunk compiles
-            rate = timed_steps / t["chunks_s"] if t["chunks_s"] > 0 else float("nan")
+            rate = chunk_rate(res)
             print(f"{m:>17} {n:>5} {rate:>13,.0f} {t['compile_s']:>9.1f} {t['ifige_s']:>8.1f} "
                   f"{n * args.steps / t['ifige_s']:>10,.0f} {t['ogahc_s']:>8.1f} {t['total_s']:>8.1f} "
                   f"{res.metrics['n_nodes'][:, -1].mean():>6.0f} {res.metrics['n_skills'][:, -1].mean():>6.1f}",

@@ -1,7 +1,7 @@
 """Speed and memory of the learning core (issue LEARN): prints its figures.
 
     .venv/bin/python experiments/bench_learn.py [--quick] [--seeds 16] [--steps 2000] [--cpu-devices 1]
-        [--single-thread]
+        [--single-thread] [--processes 1]
 
 Per-step cost, inside `lax.scan` under `jit(vmap)` over seeds, of
   - novelty reward + insert at capacity 2 500 in 4-D (memory full, so every insert runs the eviction rule; also
@@ -11,6 +11,10 @@ Per-step cost, inside `lax.scan` under `jit(vmap)` over seeds, of
 and the device memory per seed of the multi-valley agent's arrays (built with the real constructors).
 The memories are filled with random states (the cost does not depend on the values); the option of each step is
 drawn at random among the 32 slots, beforehand, with the states and keys (only the component itself is timed).
+
+--processes P runs P copies side by side, each pinned to a core of its own with one XLA thread and seeds/P of the
+seeds (how the experiments use a multi-core CPU, `imrl_jax.runtime.map_on_cores`), and prints each figure summed
+over the copies (they run the same sequence at the same time, so each copy's timing includes the other's load).
 """
 
 from __future__ import annotations
@@ -28,10 +32,53 @@ def parse():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cpu-devices", type=int, default=1, help="shard the seed axis over this many CPU devices")
     ap.add_argument("--single-thread", action="store_true", help="one XLA intra-op thread (imrl_jax.runtime)")
+    ap.add_argument("--processes", type=int, default=1, help="copies side by side, one per core (see docstring)")
     return ap.parse_args()
 
 
+def run_copies(args) -> None:
+    """--processes: run this script P times at once, each pinned to one core with seeds/P seeds; sum the figures."""
+    import re
+    import subprocess
+    import sys
+
+    from imrl_jax.runtime import cpu_cores
+
+    cores = cpu_cores()
+    if args.processes > len(cores) or args.seeds % args.processes:
+        raise SystemExit(f"--processes {args.processes}: needs that many cores (have {len(cores)}) and must divide "
+                         f"--seeds {args.seeds}")
+    argv, skip = [], False  # this command line without --processes, with seeds/P seeds
+    for a in sys.argv[1:]:
+        if skip or a.startswith("--processes="):
+            skip = False
+            continue
+        if a == "--processes":
+            skip = True
+            continue
+        argv.append(a)
+    argv += ["--seeds", str(args.seeds // args.processes)]
+    procs = [subprocess.Popen([sys.executable, __file__, *argv], stdout=subprocess.PIPE, text=True,
+                              preexec_fn=lambda c=c: os.sched_setaffinity(0, {c}))
+             for c in cores[:args.processes]]
+    outs = [p.communicate()[0] for p in procs]
+    if any(p.returncode for p in procs):
+        raise SystemExit("a copy failed:\n" + "\n".join(outs))
+    print(f"{args.processes} copies side by side, each pinned to one core with {args.seeds // args.processes} seeds")
+    print(outs[0].splitlines()[0])
+    line = re.compile(r"^(.*?)\s+([\d,]+) queries/s")
+    rows = [[m.groups() for m in map(line.match, o.splitlines()) if m] for o in outs]
+    for parts in zip(*rows, strict=True):
+        total = sum(float(r.replace(",", "")) for _, r in parts)
+        each = " + ".join(f"{float(r.replace(',', '')):,.0f}" for _, r in parts)
+        print(f"{parts[0][0]:<58s} {total:>12,.0f} queries/s  (= {each})")
+    print("\n".join(outs[0].splitlines()[len(rows[0]) + 1:]))
+
+
 ARGS = parse()
+if ARGS.processes > 1:
+    run_copies(ARGS)
+    raise SystemExit(0)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 

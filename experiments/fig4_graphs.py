@@ -55,13 +55,14 @@ def node_valleys(env: MultiValley, nodes_scaled: np.ndarray) -> np.ndarray:
 
 def from_agent(args) -> None:
     """Fig. 4 from the developmental agent's graphs (kept at 20 000, 30 000 and 50 000 steps)."""
-    from imrl_jax.agents.development import DevelopmentConfig, run_or_load
+    from imrl_jax.agents.development import DevelopmentConfig, processes_for, run_or_load
     from imrl_jax.analysis.figures import plot_agent_graphs
 
     if not 0 <= args.seed < args.seeds:
         raise SystemExit(f"--seed {args.seed} is not among the {args.seeds} seeds of the run")
     cfg = DevelopmentConfig(total_steps=args.dev_steps, motivation=args.motivation)
-    res = run_or_load(cfg, range(args.seeds), root=args.runs)
+    res = run_or_load(cfg, range(args.seeds), root=args.runs,
+                      processes=args.processes or processes_for(args.seeds))
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"fig4_agent_{args.motivation}_seed{args.seed}.png")
     plot_agent_graphs(res, path, seed_index=args.seed)
@@ -81,6 +82,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=10, help="seeds of the development run (agent source)")
     ap.add_argument("--dev-steps", type=int, default=150_000, help="length of the development run (agent source)")
     ap.add_argument("--runs", default="results/development", help="where development runs are cached")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="split each development run's seeds over this many processes (default: one per CPU core)")
     args = ap.parse_args(argv)
     if any(s <= 0 for s in args.steps):
         ap.error("--steps must be positive")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from imrl_jax.agents.development import DevelopmentConfig, run_or_load
+from imrl_jax.agents.development import DevelopmentConfig, processes_for, run_or_load
 from imrl_jax.analysis import figures
 from imrl_jax.analysis.results import write_json
 from imrl_jax.config import with_overrides
@@ -30,6 +30,8 @@ def main(argv=None):
     ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
     ap.add_argument("--out", default="results/fig5_fig6")
     ap.add_argument("--runs", default="results/development", help="where the runs are cached")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="split each run's seeds over this many processes (default: one per CPU core)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a DevelopmentConfig value (dotted, repeatable), e.g. --set options.init_value=0")
     args = ap.parse_args(argv)
@@ -43,7 +45,8 @@ def main(argv=None):
     results = {}
     for m in args.motivations:
         cfg = dataclasses.replace(base, motivation=m)
-        results[m] = run_or_load(cfg, range(args.seeds), root=args.runs)
+        results[m] = run_or_load(cfg, range(args.seeds), root=args.runs,
+                                  processes=args.processes or processes_for(args.seeds))
 
     figures.plot_success(results, out / "fig5_success.png")
     figures.plot_explore(results, out / "fig6_explore.png")

@@ -8,7 +8,8 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
 Development snapshots come from imrl_jax.agents.development.run_or_load (cached under --runs); each task-phase run
 is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
 --out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
-from there. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured
+from there. On a CPU the settings run side by side, one process per core (--processes; with --batch setting).
+Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured
 numbers.
 """
 
@@ -22,12 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from imrl_jax.agents import tasks as T
-from imrl_jax.agents.development import DevelopmentConfig, run_or_load
+from imrl_jax.agents.development import DevelopmentConfig, processes_for, run_or_load
 from imrl_jax.agents.flat import FlatConfig, run_flat
 from imrl_jax.analysis import results as results_io
 from imrl_jax.analysis.results import mean_sem, write_json
 from imrl_jax.config import to_dict, with_overrides
 from imrl_jax.envs.multivalley import EnvParams
+from imrl_jax.runtime import map_on_cores
 
 MOTIVATIONS = ("novelty", "prediction_error")
 DEV_STEPS = (10_000, 30_000, 50_000, 100_000, 150_000)
@@ -106,6 +108,9 @@ def main(argv=None):
     ap.add_argument("--flat-set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a FlatConfig value (dotted, repeatable), e.g. --flat-set qlearning.gamma=0.999")
     ap.add_argument("--runs", default="results/development", help="where development runs are cached")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="processes side by side, one per CPU core (default: one per core): each development run's "
+                         "seeds are split over them, and with --batch setting the task-phase settings too")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 seeds, 30 episodes, 10 000 dev steps")
     ap.add_argument("--bench", type=int, default=0, metavar="STEPS",
                     help="only measure throughput: STEPS steps per lane for 10 and 100 lanes, then exit")
@@ -143,7 +148,8 @@ def main(argv=None):
         else:
             cfg = DevelopmentConfig(motivation=m, total_steps=max(dev_steps), snapshot_steps=tuple(dev_steps))
         cfg = with_overrides(cfg, args.dev_set)
-        res = run_or_load(cfg, seeds, root=args.runs)
+        res = run_or_load(cfg, seeds, root=args.runs,
+                          processes=args.processes or processes_for(len(seeds)))
         for d in dev_steps:
             snapshots[(m, d)] = Path(res.folder) / f"snapshot_{d}.npz"
             if not snapshots[(m, d)].exists():
@@ -161,6 +167,21 @@ def main(argv=None):
         if k not in todo:
             results[labels[k]] = load_same_config(out / labels[k], tcfg)
     groups = [todo] if args.batch == "all" and todo else [[k] for k in todo]
+    fcfg = with_overrides(FlatConfig(n_episodes=args.episodes, env=env), args.flat_set)
+    items = [(tcfg, snapshots[k], seeds, labels[k], out / labels[k], out / f"checkpoint_{labels[k]}.pkl")
+             for k in todo]
+    if not args.no_flat and not results_io.is_finished(out / "flat"):  # first: it overlaps the skill settings
+        items.insert(0, (fcfg, None, seeds, "flat", out / "flat", out / "checkpoint_flat.pkl"))
+    processes = min(args.processes or processes_for(len(items)), len(items))
+    parallel = args.batch == "setting" and processes > 1
+    timings["processes"] = processes if parallel else 1
+    if parallel:
+        # One setting at a time per process, each process pinned to a core of its own (map_on_cores); the flat
+        # agent is one of them, and is read back below.
+        map_on_cores(T.run_and_save, [((items[i::processes],), {}) for i in range(processes)])
+        for k in todo:
+            results[labels[k]] = load_same_config(out / labels[k], tcfg)
+        groups = []
     for group in groups:
         names = [labels[k] for k in group]
         # An interrupted call continues from this file when the same command is run again.
@@ -173,7 +194,6 @@ def main(argv=None):
 
     if not args.no_flat:
         t0 = time.perf_counter()
-        fcfg = with_overrides(FlatConfig(n_episodes=args.episodes, env=env), args.flat_set)
         results["flat"], _ = cached(out / "flat", lambda: run_flat(fcfg, seeds, checkpoint=out / "checkpoint_flat.pkl"),
                                     fcfg)
         timings["flat_s"] = time.perf_counter() - t0
@@ -190,7 +210,8 @@ def main(argv=None):
     plot(results, ref, args, out / "fig7_tasks.png")
     print(f"\nwrote {out / 'fig7_tasks.png'} and {out / 'summary.json'}; wall time {timings['total_s']:.0f} s "
           f"(development {timings['development_s']:.0f} s, skills {timings['skills_s']:.0f} s, "
-          f"flat {timings.get('flat_s', 0):.0f} s)")
+          f"flat {timings.get('flat_s', 0):.0f} s" + (f"; skills and flat side by side in {processes} processes)"
+                                                       if parallel else ")"))
 
 
 def bench(steps: int, runs: str) -> None:

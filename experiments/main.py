@@ -23,7 +23,7 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from imrl_jax.agents.development import DevelopmentConfig, run_development  # noqa: E402
+from imrl_jax.agents.development import DevelopmentConfig, chunk_rate, processes_for, run_development  # noqa: E402
 from imrl_jax.analysis import figures  # noqa: E402
 from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
 
@@ -34,6 +34,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=60_000)
     ap.add_argument("--motivation", default="novelty", choices=["novelty", "prediction_error"])
     ap.add_argument("--out", default="results/main")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="split the seeds over this many processes (default: one per CPU core)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -49,7 +51,8 @@ def main(argv=None):
         graph_steps=tuple(sorted({s for s in (20_000, steps // 2, steps) if 0 < s <= steps and s % 5_000 == 0})),
     )
     print(f"developmental period: {args.seeds} seeds × {steps} steps, motivation {args.motivation}")
-    res = run_development(cfg, seeds=range(args.seeds), out=out / "run")
+    processes = args.processes or processes_for(args.seeds)
+    res = run_development(cfg, seeds=range(args.seeds), out=out / "run", processes=processes)
 
     figures.plot_success({args.motivation: res}, out / "success.png")
     figures.plot_explore({args.motivation: res}, out / "explore.png")
@@ -57,13 +60,12 @@ def main(argv=None):
 
     s = figures.success_summary(res)
     t = res.timings
-    agent_steps = args.seeds * (steps - cfg.chunk_steps)
     print(f"\nskills per seed at the end: {res.metrics['n_skills'][:, -1].tolist()} (the paper's domain: 8)")
     print(f"graph nodes per seed: {res.metrics['n_nodes'][:, -1].tolist()}")
     print(f"skill success ratio: first {s['initial']:.2f}, last {s['final']:.2f} (paper: ~0.25 at first, "
           f"~{figures.PAPER_SUCCESS_AT_1E5[args.motivation]} after 1e5 steps)")
-    print(f"time: {t['total_s']:.1f} s total; jitted chunks {t['chunks_s']:.1f} s "
-          f"({agent_steps / max(t['chunks_s'], 1e-9):,.0f} agent steps/s over {args.seeds} seeds, after compile "
+    print(f"time: {t['total_s']:.1f} s total in {processes} process(es); jitted chunks {t['chunks_s']:.1f} s "
+          f"({chunk_rate(res):,.0f} agent steps/s over {args.seeds} seeds, after compile "
           f"{t['compile_s']:.1f} s), IFIGE {t['ifige_s']:.1f} s, OGAHC {t['ogahc_s']:.1f} s")
     print(f"wrote {', '.join(str(out / f) for f in ('domain.png', 'graphs.png', 'success.png', 'explore.png'))}")
 

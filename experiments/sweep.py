@@ -7,15 +7,20 @@ from __future__ import annotations
 
 import argparse
 
-from imrl_jax.sweep import read_sweep, run_sweep
+from imrl_jax.agents.development import processes_for
+from imrl_jax.sweep import default_experiments, read_sweep, run_sweep
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sweep", help="sweep file (.toml or .json)")
     ap.add_argument("--out", default="results", help="results root (default: results)")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="split each config's seeds over this many processes (default: one per CPU core)")
     args = ap.parse_args(argv)
-    folders = run_sweep(read_sweep(args.sweep), args.out)
+    spec = read_sweep(args.sweep)
+    processes = args.processes or processes_for(len(spec["seeds"]))
+    folders = run_sweep(spec, args.out, experiments=default_experiments(processes))
     for f in folders:
         print(f)
 

@@ -7,13 +7,17 @@ its intra-op threads ("outer_dimension_partitions" in the compiled HLO); for IFI
 default pool, 28 000–30 800 with one thread; two graphs in two Python threads 52 700 in all with the default pool,
 30 700 with one thread (the two calls then queue for it). Through the `IFIGE` host object the gains are smaller
 (docs/graph.md; these figures predate IFIGE's local searches, which made both settings faster). So use it for one
-graph at a time (`bench_graph.py --single-thread`); the development agent, which
-runs a graph per seed in a thread pool, keeps the default.
+graph at a time (`bench_graph.py --single-thread`).
+
+`map_on_cores(fn, calls)` runs calls side by side in fresh processes, each pinned to a core of its own and so with
+one XLA thread: how the experiments use a multi-core CPU (`run_development(processes=)`, the figure scripts'
+`--processes`).
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 
 
 def single_threaded_xla() -> None:
@@ -37,3 +41,82 @@ def single_threaded_xla() -> None:
         jax.devices()
     finally:
         os.sched_setaffinity(0, before)
+
+
+def cpu_cores() -> list[int]:
+    """The CPUs this process may run on (sorted ids)."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def _pinned_worker(core: int, fn, args: tuple, kwargs: dict, conn) -> None:
+    # Pinned before JAX creates its backend, so XLA sizes its pools to one CPU (as single_threaded_xla) and the
+    # process stays on its own core.
+    import traceback
+
+    try:
+        os.sched_setaffinity(0, {core})
+        import jax
+
+        jax.config.update("jax_platforms", "cpu")  # jax is imported already (unpickling fn), its backend is not
+        conn.send((True, fn(*args, **kwargs)))
+    except BaseException as e:  # noqa: BLE001 -- reported to the parent, which raises
+        conn.send((False, f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
+    finally:
+        conn.close()
+
+
+def map_on_cores(fn, calls: Sequence[tuple[tuple, dict]], cores: Sequence[int] | None = None) -> list:
+    """Run fn(*args, **kwargs) for each (args, kwargs) in `calls`, each in a fresh process pinned to a core of its
+    own with single-threaded XLA on the CPU; return the results in order.
+
+    This is how the experiments use a multi-core CPU: the seeds are split into groups, one process per core.
+    Measured on this project's 2-core CPU (2026-12-15, development chunks, 10 seeds): one process with XLA's
+    default threads 27 500 agent steps/s, one single-threaded process 48 400, two single-threaded processes of 5
+    seeds 110 000 in all (docs/development.md). XLA's intra-op threads split small loops, which costs more than
+    it saves; separate processes share nothing.
+
+    `fn` and the results must be picklable (a module-level function; processes are spawned, not forked, as JAX
+    is not fork-safe). A worker's exception is raised here as RuntimeError with its traceback; if the parent is
+    interrupted the workers are terminated. Needs os.sched_setaffinity (Linux).
+    """
+    import multiprocessing as mp
+    import multiprocessing.connection
+
+    if not hasattr(os, "sched_setaffinity"):
+        raise RuntimeError("map_on_cores needs os.sched_setaffinity (Linux); use one process instead")
+    cores = list(cpu_cores() if cores is None else cores)
+    if len(calls) > len(cores):
+        raise ValueError(f"{len(calls)} processes asked for but only {len(cores)} cores are available ({cores})")
+    ctx = mp.get_context("spawn")
+    procs, conns = [], []
+    try:
+        for core, (args, kwargs) in zip(cores, calls, strict=False):
+            parent, child = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_pinned_worker, args=(core, fn, tuple(args), dict(kwargs), child), daemon=True)
+            p.start()
+            child.close()
+            procs.append(p)
+            conns.append(parent)
+        out: list = [None] * len(procs)
+        pending = dict(enumerate(conns))
+        while pending:  # in completion order, so that a failure is seen as soon as it happens
+            for conn in mp.connection.wait(list(pending.values())):
+                i = next(j for j, c in pending.items() if c is conn)
+                del pending[i]
+                try:
+                    ok, payload = conn.recv()
+                except EOFError:
+                    procs[i].join()
+                    raise RuntimeError(f"worker {i} (core {cores[i]}) died without a result "
+                                       f"(exit code {procs[i].exitcode})") from None
+                if not ok:
+                    raise RuntimeError(f"worker {i} (core {cores[i]}) failed:\n{payload}")
+                out[i] = payload
+        return out
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()

@@ -76,13 +76,16 @@ def expand(spec: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
-def default_experiments() -> dict[str, tuple[Callable[[dict], Any], Callable[..., Any]]]:
-    """The experiments a sweep file can name: name -> (make_config(dict), run(config, seeds, out=folder))."""
+def default_experiments(processes: int = 1) -> dict[str, tuple[Callable[[dict], Any], Callable[..., Any]]]:
+    """The experiments a sweep file can name: name -> (make_config(dict), run(config, seeds, out=folder)).
+
+    processes: each config's seeds split over this many processes (`run_development(processes=)`)."""
     from imrl_jax.agents.development import DevelopmentConfig, run_development
 
     return {
         "development": (DevelopmentConfig.from_dict,
-                        lambda cfg, seeds, out: run_development(cfg, seeds, out=out, progress=False)),
+                        lambda cfg, seeds, out: run_development(cfg, seeds, out=out, progress=False,
+                                                                processes=processes)),
     }
 
 

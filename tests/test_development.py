@@ -225,3 +225,35 @@ def test_interrupted_run_resumes_from_its_checkpoint_and_equals_uninterrupted(no
     for k in novelty_run.metrics:
         np.testing.assert_array_equal(res.metrics[k], novelty_run.metrics[k], err_msg=k)
     assert res.final_skills == novelty_run.final_skills
+
+
+def test_processes_split_the_seeds_and_merge_to_the_same_run(novelty_run, tmp_path):
+    """Two single-threaded processes of one seed each give the one-process run: metrics, graphs, skills and every
+    snapshot array identical; the parts' folders are gone and their timings kept."""
+    out = tmp_path / "split"
+    res = run_development(TINY, seeds=[0, 1], out=out, progress=False, processes=2)
+    assert res.seeds == novelty_run.seeds and res.final_skills == novelty_run.final_skills
+    for group in ("metrics", "per_skill"):
+        a, b = getattr(res, group), getattr(novelty_run, group)
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{group}/{k}")
+    assert res.graphs.keys() == novelty_run.graphs.keys()
+    for step, recs in res.graphs.items():
+        for mine, ref in zip(recs, novelty_run.graphs[step], strict=True):
+            for k in ref:
+                np.testing.assert_array_equal(mine[k], ref[k], err_msg=f"graph {step} {k}")
+    for step in TINY.snapshot_steps:
+        mine = load_snapshot(out / f"snapshot_{step}.npz")
+        ref = load_snapshot(novelty_run.folder / f"snapshot_{step}.npz")
+        assert mine.keys() == ref.keys()
+        for k in ref:
+            np.testing.assert_array_equal(mine[k], ref[k], err_msg=f"snapshot {step} {k}")
+    assert not (out / "parts").exists()
+    again = load_results(out)
+    assert len(again.timings["parts"]) == 2
+    np.testing.assert_array_equal(again.metrics["success_ratio"], novelty_run.metrics["success_ratio"])
+    with pytest.raises(ValueError, match="processes must be a positive int"):
+        run_development(TINY, seeds=[0, 1], processes=0)
+    with pytest.raises(ValueError, match="callback"):
+        run_development(TINY, seeds=[0, 1], processes=2, callback=print)

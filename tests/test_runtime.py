@@ -1,4 +1,5 @@
-"""imrl_jax.runtime: the single-threaded XLA switch refuses a live backend and restores the thread's affinity."""
+"""imrl_jax.runtime: the single-threaded XLA switch refuses a live backend and restores the thread's affinity;
+map_on_cores pins one process per core and reports a worker's failure."""
 
 import os
 import subprocess
@@ -7,7 +8,7 @@ import sys
 import jax
 import pytest
 
-from imrl_jax.runtime import single_threaded_xla
+from imrl_jax.runtime import cpu_cores, map_on_cores, single_threaded_xla
 
 
 def test_refuses_once_the_backend_exists():
@@ -25,3 +26,18 @@ def test_fresh_process_gets_a_backend_and_its_affinity_back():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["True", "6.0"]
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
+def test_map_on_cores_pins_each_process_to_its_own_core():
+    cores = cpu_cores()[:2]
+    got = map_on_cores(os.sched_getaffinity, [((0,), {})] * len(cores))
+    assert got == [{c} for c in cores]
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
+def test_map_on_cores_raises_a_workers_error_and_refuses_too_many_processes():
+    with pytest.raises(RuntimeError, match=r"worker 0 \(core \d+\) failed:\nValueError: invalid literal"):
+        map_on_cores(int, [(("x",), {})])
+    with pytest.raises(ValueError, match="processes asked for but only"):
+        map_on_cores(int, [(("1",), {})] * (len(cpu_cores()) + 1))

@@ -294,6 +294,25 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path, monkeypatch,
             T.run_tasks_batch(cfg, [(handmade_snapshot(2), [0, 1], [1, 0])], ["a"], progress=False, checkpoint=ckpt)
 
 
+def test_run_and_save_writes_what_the_direct_runs_give(tmp_path):
+    """The worker of Figure 7's process split: a skill setting and the flat agent, saved and read back, equal the
+    same runs made directly."""
+    from imrl_jax.agents import flat as F
+
+    fcfg = F.FlatConfig(n_episodes=3, chunk_steps=300, env=SMALL.env)
+    snap = handmade_snapshot(2)
+    items = [(fcfg, None, [0, 1], "flat", tmp_path / "flat", tmp_path / "ck_flat.pkl"),
+             (SMALL, snap, [0, 1], "skills", tmp_path / "skills", tmp_path / "ck_skills.pkl")]
+    assert T.run_and_save(items, progress=False) == [str(tmp_path / "flat"), str(tmp_path / "skills")]
+    direct = {"flat": F.run_flat(fcfg, seeds=[0, 1], progress=False),
+              "skills": T.run_tasks_batch(SMALL, [(snap, [0, 1], [0, 1])], ["skills"], progress=False)[0]}
+    for name, ref in direct.items():
+        got = T.load_task_results(tmp_path / name)
+        np.testing.assert_array_equal(got.steps_per_episode, ref.steps_per_episode)
+        np.testing.assert_array_equal(got.tasks, ref.tasks)
+        assert not (tmp_path / f"ck_{name}.pkl").exists()
+
+
 def test_bad_input_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="snapshot"):
         T.run_tasks(SMALL, tmp_path / "snapshot_10000.npz", seeds=[0], progress=False)

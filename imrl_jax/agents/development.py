@@ -413,6 +413,8 @@ def run_development(
     progress: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_every: int | None = 25_000,
+    processes: int = 1,
+    label: str | None = None,
 ) -> Results:
     """Run the developmental period for every seed (vmapped) and return its metrics.
 
@@ -421,12 +423,25 @@ def run_development(
     (rounded to chunks; None or 0: never). A run started again on the same folder with the same config and seeds
     continues from the checkpoint and gives the same results as an uninterrupted run; the checkpoint is deleted
     when the run finishes. It is a pickle: only resume from folders you wrote yourself.
+    processes: split the seeds into this many contiguous groups, each run in a process of its own pinned to one
+    CPU core with single-threaded XLA (`imrl_jax.runtime.map_on_cores`), and merge the results; the same numbers
+    as one process (each seed's run does not depend on the others in its batch). With `out`, each group runs in
+    out/parts/<seeds>/ (its own checkpoint) and the merged results and snapshots are written to `out`. For CPUs;
+    `processes_for(n_seeds)` gives one per core. Not with `callback`.
+    label: the progress lines' tag (default: the motivation).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must not be empty")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {seeds}")
+    if not isinstance(processes, int) or processes < 1:
+        raise ValueError(f"processes must be a positive int, got {processes!r}")
+    if processes > 1 and len(seeds) > 1:
+        if callback is not None:
+            raise ValueError("callback runs in this process: use processes=1 with a callback")
+        return _run_in_processes(config, seeds, out, progress, checkpoint_every, min(processes, len(seeds)))
+    tag = label or config.motivation
     c = config
     agent = DevelopmentAgent(c)
     env = agent.env
@@ -467,7 +482,7 @@ def run_development(
         for k in CHUNK_METRICS:  # a checkpoint written before a metric existed: zeros for the chunks done
             chunk_vals.setdefault(k, [[0] * n for _ in chunk_vals["n_nodes"]])
         if progress:
-            print(f"[development {c.motivation}] resuming {folder} at step {ck['steps_done']}", flush=True)
+            print(f"[development {tag}] resuming {folder} at step {ck['steps_done']}", flush=True)
     for chunk in range(start_chunk, n_chunks):
         installed = np.zeros(n, int)
         tc = time.perf_counter()
@@ -529,7 +544,7 @@ def run_development(
                 1, win_sums["successes"][-1][:, :, 1:].sum() + win_sums["failures"][-1][:, :, 1:].sum()
             )
             print(
-                f"[development {c.motivation}] step {steps_done:>7d}/{c.total_steps}  "
+                f"[development {tag}] step {steps_done:>7d}/{c.total_steps}  "
                 f"nodes {np.mean(chunk_vals['n_nodes'][-1]):6.1f}  skills {np.mean(chunk_vals['n_skills'][-1]):4.1f}"
                 f"  success {sr:4.2f}  ({time.perf_counter() - t0:6.1f} s)",
                 flush=True,
@@ -559,6 +574,110 @@ def run_development(
         if ckpt_path is not None and ckpt_path.exists():
             ckpt_path.unlink()
     return res
+
+
+def processes_for(n_seeds: int) -> int:
+    """For `run_development(processes=)`: on JAX's CPU backend one process per core this process may use, at most
+    one per seed; on an accelerator 1 (all seeds in one vmapped batch there)."""
+    from imrl_jax.runtime import cpu_cores
+
+    if jax.default_backend() != "cpu" or not hasattr(os, "sched_setaffinity"):
+        return 1
+    return max(1, min(n_seeds, len(cpu_cores())))
+
+
+def chunk_rate(res: Results) -> float:
+    """Agent steps/s of the jitted chunks after the first (which compiles), summed over the seeds — and over the
+    parts of a run split across processes, which run side by side."""
+    c = res.config
+    parts = res.timings.get("parts", [res.timings])
+    sizes = [len(g) for g in np.array_split(np.arange(len(res.seeds)), len(parts))]
+    steps = c.total_steps - c.chunk_steps
+    return float(sum(k * steps / p["chunks_s"] if p["chunks_s"] > 0 else np.nan for k, p in zip(sizes, parts,
+                                                                                                 strict=True)))
+
+
+def _run_part(config: DevelopmentConfig, seeds: list[int], out: Path | None, progress: bool,
+              checkpoint_every: int | None, label: str) -> Results:
+    """One group of `_run_in_processes` (in its worker): reuse a finished part, else run (or resume) it."""
+    if out is not None and results_io.is_finished(out):
+        res = load_results(out)
+        if res.seeds == seeds and res.config.to_dict() == config.to_dict():
+            return res
+    return run_development(config, seeds, out=out, progress=progress, checkpoint_every=checkpoint_every,
+                           label=label)
+
+
+def _run_in_processes(config, seeds, out, progress, checkpoint_every, processes) -> Results:
+    from imrl_jax.runtime import map_on_cores
+
+    t0 = time.perf_counter()
+    groups = [[int(x) for x in g] for g in np.array_split(np.asarray(seeds), processes)]
+    folder = Path(out) if out is not None else None
+    part_dirs = [folder / "parts" / f"s{g[0]}-{g[-1]}x{len(g)}" if folder is not None else None for g in groups]
+    calls = [((config, g, d, progress, checkpoint_every, f"{config.motivation} seeds {g[0]}-{g[-1]}"), {})
+             for g, d in zip(groups, part_dirs, strict=True)]
+    parts = map_on_cores(_run_part, calls)
+    res = merge_results(parts)
+    res.timings["total_s"] = time.perf_counter() - t0
+    if folder is not None:
+        for step in config.snapshot_steps:
+            name = f"snapshot_{step}.npz"
+            if all((d / name).exists() for d in part_dirs):
+                results_io.write_npz(folder / name, merge_snapshots([load_snapshot(d / name) for d in part_dirs]))
+        res.folder = folder
+        save_results(res, folder)
+        import shutil
+
+        shutil.rmtree(folder / "parts", ignore_errors=True)
+        (folder / CHECKPOINT_FILE).unlink(missing_ok=True)  # of an earlier one-process try of this run, now done
+    return res
+
+
+def merge_results(parts: Sequence[Results]) -> Results:
+    """Results of runs of one config on disjoint seed groups, as one run over all their seeds (in order).
+
+    Timings: each phase's longest part (the parts run side by side), with every part's own under "parts"."""
+    first = parts[0]
+    for p in parts[1:]:
+        if p.config.to_dict() != first.config.to_dict():
+            raise ValueError("merge_results: the parts were run with different configs")
+    graphs: dict[int, list[dict[str, np.ndarray]]] = {}
+    for p in parts:
+        for step, recs in p.graphs.items():
+            graphs.setdefault(step, []).extend(recs)
+    phases = ("compile_s", "chunks_s", "ifige_s", "ogahc_s", "total_s")
+    timings: dict[str, Any] = {k: max(float(p.timings.get(k, 0.0)) for p in parts) for k in phases}
+    timings["parts"] = [{k: v for k, v in p.timings.items() if k != "parts"} for p in parts]
+    return Results(
+        config=first.config, seeds=[s for p in parts for s in p.seeds], steps=first.steps,
+        chunk_steps=first.chunk_steps,
+        metrics={k: np.concatenate([p.metrics[k] for p in parts]) for k in first.metrics},
+        per_skill={k: np.concatenate([p.per_skill[k] for p in parts]) for k in first.per_skill},
+        graphs=graphs, final_skills=[sk for p in parts for sk in p.final_skills], timings=timings,
+    )
+
+
+_PER_SEED_KEYS = ("ifige/", "labels/", "slots/")  # "<prefix><seed index>[/<name>]"; the rest has a seed axis
+
+
+def merge_snapshots(parts: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Snapshots (dicts of arrays, as `load_snapshot` returns) of disjoint seed groups as one snapshot."""
+    merged: dict[str, np.ndarray] = {}
+    offset = 0
+    for part in parts:
+        n = int(part["n_seeds"])
+        for k, v in part.items():
+            prefix = next((p for p in _PER_SEED_KEYS if k.startswith(p)), None)
+            if prefix is not None:
+                i, _, rest = k[len(prefix):].partition("/")
+                merged[f"{prefix}{int(i) + offset}" + (f"/{rest}" if rest else "")] = v
+        offset += n
+    for k in parts[0]:
+        if k != "n_seeds" and not k.startswith(_PER_SEED_KEYS):
+            merged[k] = np.concatenate([p[k] for p in parts])
+    merged["n_seeds"] = np.asarray(offset)
+    return merged
 
 
 CHECKPOINT_FILE = "checkpoint.pkl"
@@ -665,7 +784,7 @@ def load_results(folder: str | Path) -> Results:
 
 
 def run_or_load(config: DevelopmentConfig, seeds: Sequence[int], root: str | Path = "results/development",
-                progress: bool = True) -> Results:
+                progress: bool = True, processes: int = 1) -> Results:
     """Results of (config, seeds) from `root/<config-hash>-s<seeds>/` if finished there, else run and save them."""
     from imrl_jax.config import config_hash
 
@@ -678,4 +797,4 @@ def run_or_load(config: DevelopmentConfig, seeds: Sequence[int], root: str | Pat
             if progress:
                 print(f"[development {config.motivation}] loaded finished run from {folder}", flush=True)
             return res
-    return run_development(config, seeds, out=folder, progress=progress)
+    return run_development(config, seeds, out=folder, progress=progress, processes=processes)

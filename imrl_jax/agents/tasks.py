@@ -545,6 +545,27 @@ def run_tasks_batch(
     return out
 
 
+def run_and_save(items: Sequence[tuple[Any, str | Path | dict | None, Sequence[int], str, str | Path, str | Path]],
+                 progress: bool = True) -> list[str]:
+    """Run task-phase settings one after another and save each. items: (config, snapshot, seeds, label, folder,
+    checkpoint); a skill setting (TaskConfig) runs as `run_tasks_batch(config, [(snapshot, seeds, seeds)],
+    [label], checkpoint=...)`, the flat agent (FlatConfig, snapshot None) as `flat.run_flat`; each is written to
+    its folder (`TaskResults.save`). For a worker process of `imrl_jax.runtime.map_on_cores`: the results travel
+    as files, and a finished setting survives an interruption of the others. Returns the folders."""
+    from imrl_jax.agents.flat import FlatConfig, run_flat
+
+    done = []
+    for config, snapshot, seeds, label, folder, ckpt in items:
+        seeds = [int(x) for x in seeds]
+        if isinstance(config, FlatConfig):
+            r = run_flat(config, seeds, progress=progress, checkpoint=ckpt)
+        else:
+            r = run_tasks_batch(config, [(snapshot, seeds, seeds)], [label], progress=progress, checkpoint=ckpt)[0]
+        r.save(folder)
+        done.append(str(folder))
+    return done
+
+
 def run_tasks(
     config: TaskConfig,
     snapshot: str | Path | dict,
