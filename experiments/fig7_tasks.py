@@ -73,8 +73,11 @@ def load_same_config(folder: Path, config) -> T.TaskResults:
     stored = results_io.read_json(folder / results_io.CONFIG_FILE)["config"]
     want = json.loads(json.dumps(to_dict(config), default=str))
     if stored != want:
-        a, b = _flat_keys(stored), _flat_keys(want)
+        # A field added after the results were written counts as having had its default value then.
+        defaults = _flat_keys(json.loads(json.dumps(to_dict(type(config)()), default=str)))
+        a, b = {**defaults, **_flat_keys(stored)}, _flat_keys(want)
         diff = sorted(k for k in set(a) | set(b) if a.get(k, "<missing>") != b.get(k, "<missing>"))
+    if stored != want and diff:
         raise SystemExit(f"{folder} holds results of another config (differs in {', '.join(diff)}); "
                          "choose another --out or delete that folder")
     return T.load_task_results(folder)

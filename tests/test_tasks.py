@@ -155,6 +155,13 @@ def test_choices_mask_out_exploration_and_fall_back_to_primitives_only_without_s
     # A cluster without skills (and the empty table's −1) offers exactly the 4 primitives.
     m = np.asarray(agent.choices_available(table, jnp.asarray(7)))
     assert not m[: agent.n_options].any() and m[agent.n_options:].all()
+    # The variant with primitives everywhere: the same skills, and the 4 primitives in every cluster.
+    both = T.TaskAgent(dataclasses.replace(SMALL, primitives=True), agent.n_options)
+    for cluster in (0, 1, 2, 3, 7):
+        m2 = np.asarray(both.choices_available(table, jnp.asarray(cluster)))
+        m1 = np.asarray(agent.choices_available(table, jnp.asarray(cluster)))
+        np.testing.assert_array_equal(m2[: agent.n_options], m1[: agent.n_options])
+        assert m2[agent.n_options:].all()
 
 
 def test_a_skill_chosen_in_valley_0_starts_in_valley_0():
@@ -292,6 +299,12 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path, monkeypatch,
             F.run_flat(dataclasses.replace(fcfg, n_episodes=7), seeds=[0, 1], progress=False, checkpoint=ckpt)
         else:
             T.run_tasks_batch(cfg, [(handmade_snapshot(2), [0, 1], [1, 0])], ["a"], progress=False, checkpoint=ckpt)
+
+
+def test_a_new_config_field_at_its_default_keeps_older_checkpoints_valid():
+    old = T.run_signature(SMALL, labels=["a"])
+    assert "primitives" not in old["config"]  # as in a checkpoint written before the field existed
+    assert T.run_signature(dataclasses.replace(SMALL, primitives=True), labels=["a"]) != old
 
 
 def test_run_and_save_writes_what_the_direct_runs_give(tmp_path):

@@ -26,7 +26,8 @@ No motivation, no discovery: the graph, clusters and skill table are frozen.
 
 Primitive fallback [D]: a state whose cluster has no skill (a cluster too small to be established, or a valley whose
 skills were not discovered yet) offers the 4 primitive actions as one-step choices of the task policy instead; they
-exist only where no skill exists, so everywhere else the agent chooses among its skills alone, as in the paper.
+exist only where no skill exists, so everywhere else the agent chooses among its skills alone, as in the paper
+(`TaskConfig.primitives=True` offers them everywhere, a variant).
 Why: the SMDP target bootstraps on max over the choices available at s'; with none available it would use 0 (the
 value of a terminal state), which is optimistic next to the true negative values and would lure the task policy
 into skill-less regions. A uniform random action would be available, but one-step choices with learned values let
@@ -69,6 +70,9 @@ class TaskConfig:
     top_resolutions: tuple[int, ...] = (5, 5, 3, 3)  # §4.1.2: higher-level policy 5²·3² tiles
     top_init_value: float = 0.0  # §4.1.2: higher-level values initialised to 0
     learn_options: bool = True  # §4.1.3: skills keep improving from their pseudo-reward in the task phase
+    # §4.1.3: the task policy chooses among the skills only; True also offers the 4 primitive actions everywhere,
+    # as one-step choices beside the skills (the options framework's usual setting, Sutton et al. 1999) [variant]
+    primitives: bool = False
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
     chunk_steps: int = 20_000  # steps per jitted call (progress and the stopping test run between calls)
@@ -286,9 +290,15 @@ def run_lanes(
     return carry, steps, timings
 
 
+# Config fields added after checkpoints were first written: left out of a signature while at their default, so
+# that a checkpoint written before the field existed still matches its run.
+_ADDED_FIELDS = {"primitives": False}
+
+
 def run_signature(config, **parts) -> dict[str, Any]:
     """What identifies a run for its checkpoint: the config and `parts`, as plain JSON data."""
-    return json.loads(json.dumps({"config": config.to_dict(), **parts}, default=str, sort_keys=True))
+    cfg = {k: v for k, v in config.to_dict().items() if not (k in _ADDED_FIELDS and v == _ADDED_FIELDS[k])}
+    return json.loads(json.dumps({"config": cfg, **parts}, default=str, sort_keys=True))
 
 
 def records_to_arrays(rec: EpisodeRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -424,9 +434,9 @@ class TaskAgent:
 
     def choices_available(self, table: SkillTable, cluster: jax.Array) -> jax.Array:
         """(O + n_actions,) bool: the skills starting in `cluster` (never exploration); the primitive actions
-        only where there is no such skill."""
+        only where there is no such skill (everywhere with `config.primitives`)."""
         skills = options.available_in_cluster(table, cluster).at[options.EXPLORATION].set(False)
-        prim = jnp.broadcast_to(~jnp.any(skills), (self.env.n_actions,))
+        prim = jnp.broadcast_to(~jnp.any(skills) | self.config.primitives, (self.env.n_actions,))
         return jnp.concatenate([skills, prim])
 
     def agent_step(self, st: TaskState, skills: Skills) -> TaskState:
