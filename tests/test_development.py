@@ -9,6 +9,7 @@ import pytest
 from imrl_jax.agents.development import (
     DevelopmentConfig,
     OGAHCConfig,
+    chunk_rate,
     load_results,
     load_snapshot,
     run_development,
@@ -251,7 +252,10 @@ def test_processes_split_the_seeds_and_merge_to_the_same_run(novelty_run, tmp_pa
             np.testing.assert_array_equal(mine[k], ref[k], err_msg=f"snapshot {step} {k}")
     assert not (out / "parts").exists()
     again = load_results(out)
-    assert len(again.timings["parts"]) == 2
+    assert [p["n_seeds"] for p in again.timings["parts"]] == [1, 1]
+    timed = TINY.total_steps - TINY.chunk_steps  # the first chunk compiles
+    assert chunk_rate(novelty_run) == pytest.approx(2 * timed / novelty_run.timings["chunks_s"])
+    assert chunk_rate(again) == pytest.approx(sum(timed / p["chunks_s"] for p in again.timings["parts"]))
     np.testing.assert_array_equal(again.metrics["success_ratio"], novelty_run.metrics["success_ratio"])
     with pytest.raises(ValueError, match="processes must be a positive int"):
         run_development(TINY, seeds=[0, 1], processes=0)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -589,12 +590,9 @@ def processes_for(n_seeds: int) -> int:
 def chunk_rate(res: Results) -> float:
     """Agent steps/s of the jitted chunks after the first (which compiles), summed over the seeds — and over the
     parts of a run split across processes, which run side by side."""
-    c = res.config
-    parts = res.timings.get("parts", [res.timings])
-    sizes = [len(g) for g in np.array_split(np.arange(len(res.seeds)), len(parts))]
-    steps = c.total_steps - c.chunk_steps
-    return float(sum(k * steps / p["chunks_s"] if p["chunks_s"] > 0 else np.nan for k, p in zip(sizes, parts,
-                                                                                                 strict=True)))
+    steps = res.config.total_steps - res.config.chunk_steps
+    parts = res.timings.get("parts", [{**res.timings, "n_seeds": len(res.seeds)}])
+    return float(sum(p["n_seeds"] * steps / p["chunks_s"] if p["chunks_s"] > 0 else np.nan for p in parts))
 
 
 def _run_part(config: DevelopmentConfig, seeds: list[int], out: Path | None, progress: bool,
@@ -627,8 +625,6 @@ def _run_in_processes(config, seeds, out, progress, checkpoint_every, processes)
                 results_io.write_npz(folder / name, merge_snapshots([load_snapshot(d / name) for d in part_dirs]))
         res.folder = folder
         save_results(res, folder)
-        import shutil
-
         shutil.rmtree(folder / "parts", ignore_errors=True)
         (folder / CHECKPOINT_FILE).unlink(missing_ok=True)  # of an earlier one-process try of this run, now done
     return res
@@ -648,7 +644,8 @@ def merge_results(parts: Sequence[Results]) -> Results:
             graphs.setdefault(step, []).extend(recs)
     phases = ("compile_s", "chunks_s", "ifige_s", "ogahc_s", "total_s")
     timings: dict[str, Any] = {k: max(float(p.timings.get(k, 0.0)) for p in parts) for k in phases}
-    timings["parts"] = [{k: v for k, v in p.timings.items() if k != "parts"} for p in parts]
+    timings["parts"] = [{**{k: v for k, v in p.timings.items() if k != "parts"}, "n_seeds": len(p.seeds)}
+                        for p in parts]
     return Results(
         config=first.config, seeds=[s for p in parts for s in p.seeds], steps=first.steps,
         chunk_steps=first.chunk_steps,
