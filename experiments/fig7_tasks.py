@@ -8,7 +8,8 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
 Development snapshots come from imrl_jax.agents.development.run_or_load (cached under --runs); each task-phase run
 is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
 --out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
-from there. On a CPU the settings run side by side, one process per core (--processes; with --batch setting).
+from there. On a CPU the settings run side by side, one process per core, queueing for the cores longest first
+(--processes; with --batch setting); a setting whose lanes start from the same skills as another's is run once.
 Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured
 numbers.
 """
@@ -29,7 +30,7 @@ from imrl_jax.analysis import results as results_io
 from imrl_jax.analysis.results import mean_sem, write_json
 from imrl_jax.config import to_dict, with_overrides
 from imrl_jax.envs.multivalley import EnvParams
-from imrl_jax.runtime import map_on_cores
+from imrl_jax.runtime import cpu_cores, map_on_cores
 
 MOTIVATIONS = ("novelty", "prediction_error")
 DEV_STEPS = (10_000, 30_000, 50_000, 100_000, 150_000)
@@ -169,20 +170,34 @@ def main(argv=None):
     for k in keys:
         if k not in todo:
             results[labels[k]] = load_same_config(out / labels[k], tcfg)
-    groups = [todo] if args.batch == "all" and todo else [[k] for k in todo]
+    # A setting whose lanes start from the same skills as another's (e.g. both motivations at 10 000 steps when no
+    # seed had an established skill by then) gives the same results: it is run once and copied.
+    same_as, by_digest = {}, {}
+    for k in todo:
+        d = T.skills_digest(snapshots[k], seeds, tcfg)
+        if d in by_digest:
+            same_as[k] = by_digest[d]
+            print(f"{labels[k]}: same skills as {labels[by_digest[d]]}; its results are reused")
+        else:
+            by_digest[d] = k
+    to_run = [k for k in todo if k not in same_as]
+    groups = [to_run] if args.batch == "all" and to_run else [[k] for k in to_run]
     fcfg = with_overrides(FlatConfig(n_episodes=args.episodes, env=env), args.flat_set)
+    # Longest first, so that the queue of settings balances over the processes: short developmental periods give
+    # the longest episodes, prediction error's longer than novelty's (docs/tasks.md); flat steps fastest.
+    order = sorted(to_run, key=lambda k: (k[1], k[0] != "prediction_error"))
     items = [(tcfg, snapshots[k], seeds, labels[k], out / labels[k], out / f"checkpoint_{labels[k]}.pkl")
-             for k in todo]
-    if not args.no_flat and not results_io.is_finished(out / "flat"):  # first: it overlaps the skill settings
-        items.insert(0, (fcfg, None, seeds, "flat", out / "flat", out / "checkpoint_flat.pkl"))
+             for k in order]
+    if not args.no_flat and not results_io.is_finished(out / "flat"):
+        items.append((fcfg, None, seeds, "flat", out / "flat", out / "checkpoint_flat.pkl"))
     processes = min(args.processes or processes_for(len(items)), len(items))
     parallel = args.batch == "setting" and processes > 1
     timings["processes"] = processes if parallel else 1
     if parallel:
-        # One setting at a time per process, each process pinned to a core of its own (map_on_cores); the flat
-        # agent is one of them, and is read back below.
-        map_on_cores(T.run_and_save, [((items[i::processes],), {}) for i in range(processes)])
-        for k in todo:
+        # One setting per process, each pinned to a core of its own; the settings queue for the cores
+        # (map_on_cores). The flat agent is one of them, and is read back below.
+        map_on_cores(T.run_and_save, [(([item],), {}) for item in items], cores=cpu_cores()[:processes])
+        for k in to_run:
             results[labels[k]] = load_same_config(out / labels[k], tcfg)
         groups = []
     for group in groups:
@@ -193,6 +208,11 @@ def main(argv=None):
         for k, r in zip(group, runs, strict=True):
             r.save(out / labels[k])
             results[labels[k]] = r
+    for k, src in same_as.items():
+        r = load_same_config(out / labels[src], tcfg)
+        r.config, r.label = tcfg, labels[k]
+        r.save(out / labels[k])
+        results[labels[k]] = r
     timings["skills_s"] = time.perf_counter() - t0
 
     if not args.no_flat:

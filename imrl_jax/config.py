@@ -73,9 +73,21 @@ def from_dict(cls: type[T], data: dict[str, Any]) -> T:
     return cls(**kwargs)
 
 
+def identity_dict(config: Any) -> dict[str, Any]:
+    """`to_dict` without the fields marked `metadata={"added": True}` that hold their default value: a field added
+    after results were first written then leaves their hashes and checkpoint signatures as they were."""
+    out = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if f.metadata.get("added") and f.default is not dataclasses.MISSING and v == f.default:
+            continue
+        out[f.name] = identity_dict(v) if dataclasses.is_dataclass(v) else list(v) if isinstance(v, tuple) else v
+    return out
+
+
 def config_hash(config: Any, length: int = 10) -> str:
-    """A short stable hash of a config's values (the name of its results folder)."""
-    blob = json.dumps(to_dict(config), sort_keys=True, default=str).encode()
+    """A short stable hash of a config's values (the name of its results folder); see `identity_dict`."""
+    blob = json.dumps(identity_dict(config), sort_keys=True, default=str).encode()
     return hashlib.sha1(blob).hexdigest()[:length]
 
 

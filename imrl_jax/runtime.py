@@ -69,7 +69,9 @@ def _pinned_worker(core: int, fn, args: tuple, kwargs: dict, conn) -> None:
 
 def map_on_cores(fn, calls: Sequence[tuple[tuple, dict]], cores: Sequence[int] | None = None) -> list:
     """Run fn(*args, **kwargs) for each (args, kwargs) in `calls`, each in a fresh process pinned to a core of its
-    own with single-threaded XLA on the CPU; return the results in order.
+    own with single-threaded XLA on the CPU; return the results in order. With more calls than cores, the calls
+    queue: one process per core at a time, the next call (in the given order) starting on the first core that
+    frees up, so calls of unequal length balance over the cores (give the longest first).
 
     This is how the experiments use a multi-core CPU: the seeds are split into groups, one process per core.
     Measured on this project's 2-core CPU (2026-12-15, development chunks, 10 seeds): one process with XLA's
@@ -78,8 +80,8 @@ def map_on_cores(fn, calls: Sequence[tuple[tuple, dict]], cores: Sequence[int] |
     it saves; separate processes share nothing.
 
     `fn` and the results must be picklable (a module-level function; processes are spawned, not forked, as JAX
-    is not fork-safe). A worker's exception is raised here as RuntimeError with its traceback; if the parent is
-    interrupted the workers are terminated. Needs os.sched_setaffinity (Linux).
+    is not fork-safe). A worker's exception is raised here as RuntimeError with its traceback, and the other
+    workers are terminated, as they are if the parent is interrupted. Needs os.sched_setaffinity (Linux).
     """
     import multiprocessing as mp
     import multiprocessing.connection
@@ -87,36 +89,44 @@ def map_on_cores(fn, calls: Sequence[tuple[tuple, dict]], cores: Sequence[int] |
     if not hasattr(os, "sched_setaffinity"):
         raise RuntimeError("map_on_cores needs os.sched_setaffinity (Linux); use one process instead")
     cores = list(cpu_cores() if cores is None else cores)
-    if len(calls) > len(cores):
-        raise ValueError(f"{len(calls)} processes asked for but only {len(cores)} cores are available ({cores})")
+    if not cores:
+        raise ValueError("map_on_cores needs at least one core")
     ctx = mp.get_context("spawn")
-    procs, conns = [], []
+    out: list = [None] * len(calls)
+    running: dict = {}  # connection -> (call index, core, process)
+    started = []
+
+    def start(i: int, core: int) -> None:
+        args, kwargs = calls[i]
+        parent, child = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_pinned_worker, args=(core, fn, tuple(args), dict(kwargs), child), daemon=True)
+        p.start()
+        child.close()
+        running[parent] = (i, core, p)
+        started.append(p)
+
     try:
-        for core, (args, kwargs) in zip(cores, calls, strict=False):
-            parent, child = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=_pinned_worker, args=(core, fn, tuple(args), dict(kwargs), child), daemon=True)
-            p.start()
-            child.close()
-            procs.append(p)
-            conns.append(parent)
-        out: list = [None] * len(procs)
-        pending = dict(enumerate(conns))
-        while pending:  # in completion order, so that a failure is seen as soon as it happens
-            for conn in mp.connection.wait(list(pending.values())):
-                i = next(j for j, c in pending.items() if c is conn)
-                del pending[i]
+        queue = list(range(len(calls)))
+        for core in cores[: len(queue)]:
+            start(queue.pop(0), core)
+        while running:  # in completion order, so that a failure is seen as soon as it happens
+            for conn in mp.connection.wait(list(running)):
+                i, core, p = running.pop(conn)
                 try:
                     ok, payload = conn.recv()
                 except EOFError:
-                    procs[i].join()
-                    raise RuntimeError(f"worker {i} (core {cores[i]}) died without a result "
-                                       f"(exit code {procs[i].exitcode})") from None
+                    p.join()
+                    raise RuntimeError(f"worker {i} (core {core}) died without a result "
+                                       f"(exit code {p.exitcode})") from None
                 if not ok:
-                    raise RuntimeError(f"worker {i} (core {cores[i]}) failed:\n{payload}")
+                    raise RuntimeError(f"worker {i} (core {core}) failed:\n{payload}")
                 out[i] = payload
+                p.join()
+                if queue:
+                    start(queue.pop(0), core)
         return out
     finally:
-        for p in procs:
+        for p in started:
             if p.is_alive():
                 p.terminate()
             p.join()

@@ -110,6 +110,20 @@ def test_prediction_error_motivation_runs_with_intra_option_learning():
     assert res.metrics["n_nodes"][0, -1] > 1
 
 
+def test_skills_learn_by_q_lambda_when_asked():
+    cfg = with_overrides(TINY, ["snapshot_steps=[]", "graph_steps=[]"])
+    one_step = run_development(cfg, seeds=[1], progress=False)  # seed 1 chooses skills within the 6 000 steps
+    lam = run_development(with_overrides(cfg, ["options.trace_lambda=0.9"]), seeds=[1], progress=False)
+    # The same seed explores identically until a skill first runs and learns; from then on the runs differ.
+    assert lam.per_skill["choices"][:, :, 1:].sum() > 0
+    a, b = one_step.per_skill["choices"], lam.per_skill["choices"]
+    first_skill = int(np.flatnonzero(a[0, :, 1:].sum(axis=1) > 0)[0])
+    np.testing.assert_array_equal(a[:, :first_skill], b[:, :first_skill])
+    assert not all(np.array_equal(one_step.metrics[k], lam.metrics[k], equal_nan=True) for k in lam.metrics)
+    with pytest.raises(ValueError, match="intra_option"):
+        with_overrides(cfg, ["options.trace_lambda=0.9", "options.intra_option=true"])
+
+
 def test_bad_config_errors():
     with pytest.raises(ValueError, match="unknown motivation"):
         DevelopmentConfig(motivation="curiosity")

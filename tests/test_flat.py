@@ -1,5 +1,6 @@
 """The "No skills" baseline: learning on an easy task, the Q-learning update, vmap consistency, bad input."""
 
+import dataclasses
 import math
 
 import jax
@@ -26,6 +27,35 @@ def test_flat_agent_improves_on_an_easy_task():
     assert set(np.unique(res.tasks).tolist()) <= {0, 3}
     first, last = x[:10].mean(), x[-10:].mean()
     assert last < 0.5 * first, (first, last)
+
+
+def test_flat_agent_with_traces_improves_on_an_easy_task():
+    res = run_flat(dataclasses.replace(EASY, trace_lambda=0.9), seeds=[0], progress=False)
+    x = res.steps_per_episode[0]
+    assert np.all(np.isfinite(x))
+    first, last = x[:10].mean(), x[-10:].mean()
+    assert last < 0.5 * first, (first, last)
+
+
+def test_trace_step_spreads_the_correction_over_the_recent_pairs():
+    cfg = FlatConfig(n_episodes=2, chunk_steps=10, trace_lambda=0.9)
+    agent = FlatAgent(cfg)
+    st = agent.init(jax.random.PRNGKey(3))
+    assert st.trace.e.shape == (20,)  # (0.9 · 0.99)^k >= 0.1 for k < 20
+    step = jax.jit(agent.agent_step)
+    states = [st]
+    for _ in range(6):
+        states.append(step(states[-1]))
+    last, prev = states[-1], states[-2]
+    np.testing.assert_allclose(np.asarray(last.trace.e[:6]), 0.891 ** np.arange(6), rtol=1e-5)
+    assert float(last.trace.e[6]) == 0.0
+    # The newest pair's value moves to its target exactly (lr 1); an older pair moves too, by less.
+    task = int(prev.env_state.task)
+    a0 = int(last.trace.action[0])
+    q_new = float(cmac.q_values(last.w_cmac, last.w, prev.s, task)[a0])
+    q_next = np.asarray(cmac.q_values(last.w_cmac, prev.w, last.s, task))
+    assert q_new == pytest.approx(-1.0 + 0.99 * q_next.max(), abs=1e-4)
+    assert not np.array_equal(np.asarray(last.w), np.asarray(prev.w))
 
 
 def test_one_step_is_the_q_learning_update():
@@ -57,6 +87,17 @@ def test_vmap_gives_the_numbers_of_a_single_lane():
     np.testing.assert_array_equal(both.tasks[1], alone.tasks[0])
 
 
+def test_finished_lanes_leave_the_batch_and_the_rest_give_the_same_numbers():
+    cfg = dataclasses.replace(EASY, n_episodes=4, chunk_steps=250)  # episodes of uneven length
+    three = run_flat(cfg, seeds=[4, 5, 6], progress=False)
+    # Some lane finished chunks before the last one, and ran no further (fewer lane-steps than 3 full lanes).
+    assert three.timings["lane_steps"] < 3 * three.total_steps
+    for k, seed in enumerate([4, 5, 6]):
+        alone = run_flat(cfg, seeds=[seed], progress=False)
+        np.testing.assert_array_equal(three.steps_per_episode[k], alone.steps_per_episode[0])
+        np.testing.assert_array_equal(three.solved[k], alone.solved[0])
+
+
 def test_bad_input_is_named():
     with pytest.raises(ValueError, match="resolutions"):
         FlatConfig(resolutions=(7, 7, 5))
@@ -66,5 +107,9 @@ def test_bad_input_is_named():
         FlatConfig(n_valleys=1)
     with pytest.raises(TypeError, match="env"):
         FlatConfig(env={"goal_speed": 0.03})
+    with pytest.raises(ValueError, match="lambda"):
+        FlatConfig(trace_lambda=1.2)
+    with pytest.raises(ValueError, match="min_value"):
+        FlatConfig(trace_lambda=0.9, trace_min=0.0)
     with pytest.raises(ValueError, match="distinct"):
         run_flat(FlatConfig(n_episodes=1), seeds=[1, 1], progress=False)

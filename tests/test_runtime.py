@@ -1,5 +1,5 @@
 """imrl_jax.runtime: the single-threaded XLA switch refuses a live backend and restores the thread's affinity;
-map_on_cores pins one process per core and reports a worker's failure."""
+map_on_cores pins one process per core, queues calls beyond the cores and reports a worker's failure."""
 
 import os
 import subprocess
@@ -36,8 +36,18 @@ def test_map_on_cores_pins_each_process_to_its_own_core():
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
-def test_map_on_cores_raises_a_workers_error_and_refuses_too_many_processes():
+def test_map_on_cores_raises_a_workers_error():
     with pytest.raises(RuntimeError, match=r"worker 0 \(core \d+\) failed:\nValueError: invalid literal"):
         map_on_cores(int, [(("x",), {})])
-    with pytest.raises(ValueError, match="processes asked for but only"):
-        map_on_cores(int, [(("1",), {})] * (len(cpu_cores()) + 1))
+    # A failure in a queued call is reported too, with its index.
+    with pytest.raises(RuntimeError, match=r"worker 2 \(core \d+\) failed"):
+        map_on_cores(int, [(("1",), {}), (("2",), {}), (("y",), {})], cores=cpu_cores()[:1])
+    with pytest.raises(ValueError, match="at least one core"):
+        map_on_cores(int, [(("1",), {})], cores=[])
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
+def test_more_calls_than_cores_queue_and_come_back_in_order():
+    core = cpu_cores()[:1]
+    assert map_on_cores(int, [((str(k),), {}) for k in range(4)], cores=core) == [0, 1, 2, 3]
+    assert map_on_cores(os.sched_getaffinity, [((0,), {})] * 3, cores=core) == [set(core)] * 3

@@ -10,6 +10,7 @@ import pytest
 
 from imrl_jax.agents import tasks as T
 from imrl_jax.agents.development import DevelopmentConfig, OGAHCConfig, run_development
+from imrl_jax.config import with_overrides
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac
@@ -224,6 +225,34 @@ def test_a_running_skill_learns_with_its_own_discount():
         dataclasses.replace(SMALL, options=dataclasses.replace(SMALL.options, gamma=1.5))
 
 
+def test_a_running_skill_learns_by_q_lambda_and_each_invocation_starts_a_new_trace():
+    from imrl_jax.learn import options
+
+    cfg = with_overrides(SMALL, ["options.gamma=0.999", "options.trace_lambda=0.9"])
+    one = jax.tree.map(lambda x: x[0], T.stack_skills([T.skills_from_snapshot(handmade_snapshot(1), 0, cfg)]))
+    agent = T.TaskAgent(cfg, int(one.option_w.shape[0]))
+    st = agent.init(jax.random.PRNGKey(1), one)
+    env_state = st.env_state.replace(position=ENV.valley_centre(0), velocity=jnp.zeros(2))
+    env_state = ENV.set_task(env_state, jnp.asarray(_task_index(0, 1)))  # not solved where it starts
+    s = scale(ENV.get_obs(env_state), ENV.bounds)
+    st = st.replace(env_state=env_state, s=s, cluster=options.nearest_cluster(one.table, s))
+    step = jax.jit(agent.agent_step)
+    for _ in range(5):  # from rest a skill cannot leave its valley in 5 steps
+        st = step(st, one)
+    o = int(st.choice)
+    assert 0 < o < agent.n_options and not bool(st.need_choice)
+    np.testing.assert_allclose(np.asarray(st.trace.e[:5]), (0.9 * 0.999) ** np.arange(5), rtol=1e-5)
+    assert np.all(np.asarray(st.trace.e[5:]) == 0) and np.all(np.asarray(st.trace.coding[:5]) == o)
+    # The weights that moved are exactly the tiles of the 5 stored pairs (all values start equal, so every
+    # correction is nonzero); a one-step learner would have moved only 10 per step.
+    changed = set(zip(*np.nonzero(~np.isclose(np.asarray(st.option_w), np.asarray(one.option_w))), strict=True))
+    idx, act = np.asarray(st.trace.idx), np.asarray(st.trace.action)
+    stored = {(o, int(act[k]), t, int(idx[k, t])) for k in range(5) for t in range(cfg.options.n_tilings)}
+    assert changed == stored
+    st = step(st.replace(need_choice=jnp.asarray(True)), one)  # a new invocation
+    assert float(st.trace.e[0]) == 1.0 and np.all(np.asarray(st.trace.e[1:]) == 0)
+
+
 @pytest.fixture(scope="module")
 def two_lanes():
     return T.run_tasks(SMALL, handmade_snapshot(2), seeds=[0, 1], progress=False)
@@ -324,6 +353,16 @@ def test_run_and_save_writes_what_the_direct_runs_give(tmp_path):
         np.testing.assert_array_equal(got.steps_per_episode, ref.steps_per_episode)
         np.testing.assert_array_equal(got.tasks, ref.tasks)
         assert not (tmp_path / f"ck_{name}.pkl").exists()
+
+
+def test_skills_digest_tells_equal_skills_from_different_ones():
+    a, b = handmade_snapshot(2), handmade_snapshot(2)
+    assert T.skills_digest(a, [0, 1], SMALL) == T.skills_digest(b, [0, 1], SMALL)
+    b["option_w"] = b["option_w"].copy()
+    b["option_w"][1, 1, 0, 0, 0] += 1.0  # one weight of lane 1's first skill
+    assert T.skills_digest(a, [0], SMALL) == T.skills_digest(b, [0], SMALL)
+    assert T.skills_digest(a, [0, 1], SMALL) != T.skills_digest(b, [0, 1], SMALL)
+    assert T.skills_digest(b, [0, 1], SMALL) != T.skills_digest(b, [1, 0], SMALL)  # lanes in order
 
 
 def test_bad_input_is_named(tmp_path):

@@ -46,7 +46,7 @@ from imrl_jax.envs.scaling import scale
 from imrl_jax.graph.ifige import IFIGE, IFIGEConfig
 from imrl_jax.graph.ogahc import Partition, ogahc
 from imrl_jax.graph.ogahc import skills as ogahc_skills
-from imrl_jax.learn import cmac, options, qlearning
+from imrl_jax.learn import cmac, options, qlearning, traces
 from imrl_jax.learn.options import OptionConfig, SkillTable
 from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
 from imrl_jax.motivation import base as motivation_base
@@ -114,7 +114,7 @@ class DevelopmentConfig:
             raise ValueError(f"window={self.window} must divide chunk_steps={self.chunk_steps}")
         if self.capacity_options < 2:
             raise ValueError("capacity_options must be >= 2 (slot 0 is the exploration option)")
-        options.discount(self.options, self.qlearning.gamma)  # raises on a bad options.gamma
+        options.trace_length(self.options, self.qlearning.gamma)  # raises on a bad options.gamma or trace setting
 
     @property
     def motivation_config(self):
@@ -147,6 +147,7 @@ class AgentState:
     memory: Any  # the motivation's per-option memories
     key: jax.Array
     steps: jax.Array  # () int32 agent steps so far
+    trace: traces.Trace | None = None  # the running skill's eligibility trace, only with options.trace_lambda > 0
 
 
 @struct.dataclass
@@ -199,6 +200,8 @@ class DevelopmentAgent:
             memory=self.mechanism.init(o, self.dim, c.motivation_config),
             key=k_run,
             steps=jnp.asarray(0, jnp.int32),
+            trace=None if c.options.trace_lambda <= 0 else traces.empty(
+                options.trace_length(c.options, c.qlearning.gamma), c.options.n_tilings),
         )
 
     def init_batch(self, seeds: Sequence[int]) -> AgentState:
@@ -239,6 +242,7 @@ class DevelopmentAgent:
 
         # 4. The skill learns from its pseudo-reward (the exploration option learns nothing).
         #    With options.intra_option every skill that may start in s learns from this transition instead.
+        trace = st.trace
         if c.options.intra_option:
             learners = options.skill_learners(table, st.cluster, option, True)
             option_w = options.skill_update(st.option_cmac, st.option_w, table, st.s, action, s_next, cluster_next,
@@ -246,10 +250,18 @@ class DevelopmentAgent:
         else:
             r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
             q_opt_next = cmac.q_values(st.option_cmac, st.option_w, s_next, option)
-            y_o = qlearning.one_step_target(r_o, q_opt_next, ended, options.discount(c.options, q.gamma))
-            option_w = cmac.update(
-                st.option_cmac, st.option_w, st.s, action, y_o, jnp.where(is_skill, q.lr, 0.0), option
-            )
+            gamma_o = options.discount(c.options, q.gamma)
+            y_o = qlearning.one_step_target(r_o, q_opt_next, ended, gamma_o)
+            lr_o = jnp.where(is_skill, q.lr, 0.0)
+            if trace is None:
+                option_w = cmac.update(st.option_cmac, st.option_w, st.s, action, y_o, lr_o, option)
+            else:
+                # Each invocation starts with an empty trace; the exploration option leaves it alone.
+                trace = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), traces.clear(trace), trace)
+                visited = traces.visit(trace, st.option_cmac, st.s, action, option,
+                                       c.options.trace_lambda * gamma_o, c.options.trace_min)
+                trace = jax.tree.map(lambda a, b: jnp.where(is_skill, a, b), visited, trace)
+                option_w = traces.update(st.option_cmac, st.option_w, trace, y_o - q_opt[action], lr_o)
 
         # 5. Intrinsic reward of the transition under the executing option, then store it.
         r_i, memory = self.mechanism.observe(st.memory, option, st.s, s_next, k_mem, c.motivation_config)
@@ -274,6 +286,7 @@ class DevelopmentAgent:
             memory=memory,
             key=k_next,
             steps=st.steps + 1,
+            trace=trace,
         )
         log = StepLog(
             s=st.s, action=action, s_next=s_next, chose=st.need_choice, option=option, outcome=outcome,

@@ -31,7 +31,7 @@ from imrl_jax.agents.tasks import (
 from imrl_jax.config import to_dict
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
-from imrl_jax.learn import cmac, qlearning
+from imrl_jax.learn import cmac, qlearning, traces
 from imrl_jax.learn.qlearning import QLearningConfig
 
 
@@ -49,9 +49,15 @@ class FlatConfig:
     chunk_steps: int = 20_000  # steps per jitted call
     max_total_steps: int = 0  # safety cap on steps per lane; 0 = n_episodes × max_episode_steps
     task_subset: tuple[int, ...] = ()  # task indices in play; () = all 12 (§4.1.3); a subset is for tests
+    # [D] 0 = one-step Q-learning, the paper's "Q-Learning" (§4.1.2). λ > 0: naive Q(λ) with replacing traces, as
+    # MMLF's TD agents learn (imrl_jax.learn.traces; docs/tasks.md gives the evidence); pairs whose eligibility
+    # (λγ)^k falls below trace_min (MMLF's default 0.1) are dropped.
+    trace_lambda: float = dataclasses.field(default=0.0, metadata={"added": True})
+    trace_min: float = dataclasses.field(default=0.1, metadata={"added": True})
 
     def __post_init__(self):
         _check_common(self, "FlatConfig")
+        traces.length_for(self.trace_lambda, self.qlearning.gamma, self.trace_min)  # raises on bad values
         if len(self.resolutions) != MultiValley.obs_dim or any(int(n) != n or n < 1 for n in self.resolutions):
             raise ValueError(f"FlatConfig.resolutions must be {MultiValley.obs_dim} positive integers, "
                              f"got {self.resolutions!r}")
@@ -72,6 +78,7 @@ class FlatState:
     w: jax.Array  # (n_tasks, n_actions, tilings, tiles)
     key: jax.Array
     record: EpisodeRecord
+    trace: traces.Trace | None = None  # only with trace_lambda > 0
 
 
 class FlatAgent:
@@ -89,24 +96,37 @@ class FlatAgent:
         k_cmac, k_env, k_run = jax.random.split(key, 3)
         w_cmac = cmac.make(k_cmac, c.resolutions, c.n_tilings, n_codings=self.env.n_tasks)
         obs, env_state = first_task(self.env, k_env, self.params, allowed_tasks(c))
+        trace = None
+        if c.trace_lambda > 0:
+            trace = traces.empty(traces.length_for(c.trace_lambda, c.qlearning.gamma, c.trace_min), c.n_tilings)
         return FlatState(
             env_state=env_state, s=scale(obs, self.bounds), w_cmac=w_cmac,
             w=cmac.init_weights(w_cmac, self.env.n_actions, c.init_value), key=k_run,
-            record=record_init(c.n_episodes),
+            record=record_init(c.n_episodes), trace=trace,
         )
 
     def agent_step(self, st: FlatState) -> FlatState:
-        q = self.config.qlearning
+        c = self.config
+        q = c.qlearning
         k_next, k_eps, k_task = jax.random.split(st.key, 3)
         task = st.env_state.task
-        action = qlearning.epsilon_greedy(k_eps, cmac.q_values(st.w_cmac, st.w, st.s, task), q.epsilon)
+        q_s = cmac.q_values(st.w_cmac, st.w, st.s, task)
+        action = qlearning.epsilon_greedy(k_eps, q_s, q.epsilon)
         obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
         s_next = scale(obs, self.bounds)
         y = qlearning.one_step_target(reward, cmac.q_values(st.w_cmac, st.w, s_next, task), terminated, q.gamma)
-        w = cmac.update(st.w_cmac, st.w, st.s, action, y, q.lr, task)
-        env_state, record, _ = continue_protocol(self.env, k_task, env_state, terminated, truncated, st.record,
-                                                 allowed_tasks(self.config))
-        return st.replace(env_state=env_state, s=s_next, w=w, key=k_next, record=record)
+        trace = st.trace
+        if trace is None:
+            w = cmac.update(st.w_cmac, st.w, st.s, action, y, q.lr, task)
+        else:
+            trace = traces.visit(trace, st.w_cmac, st.s, action, task, c.trace_lambda * q.gamma, c.trace_min)
+            w = traces.update(st.w_cmac, st.w, trace, y - q_s[action], q.lr)
+        env_state, record, ended = continue_protocol(self.env, k_task, env_state, terminated, truncated, st.record,
+                                                     allowed_tasks(c))
+        if trace is not None:
+            # MMLF clears the traces when an episode starts; here the next task also has another coding.
+            trace = jax.tree.map(lambda a, b: jnp.where(ended, a, b), traces.clear(trace), trace)
+        return st.replace(env_state=env_state, s=s_next, w=w, key=k_next, record=record, trace=trace)
 
     def _scan_chunk(self, st: FlatState, _unused) -> FlatState:
         st, _ = jax.lax.scan(lambda carry, _: (self.agent_step(carry), None), st, None,

@@ -50,10 +50,10 @@ import numpy as np
 from flax import struct
 
 from imrl_jax.analysis import results as results_io
-from imrl_jax.config import to_dict
+from imrl_jax.config import identity_dict, to_dict
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
-from imrl_jax.learn import cmac, options, qlearning
+from imrl_jax.learn import cmac, options, qlearning, traces
 from imrl_jax.learn.options import OptionConfig, SkillTable
 from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
 
@@ -72,7 +72,7 @@ class TaskConfig:
     learn_options: bool = True  # §4.1.3: skills keep improving from their pseudo-reward in the task phase
     # §4.1.3: the task policy chooses among the skills only; True also offers the 4 primitive actions everywhere,
     # as one-step choices beside the skills (the options framework's usual setting, Sutton et al. 1999) [variant]
-    primitives: bool = False
+    primitives: bool = dataclasses.field(default=False, metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
     chunk_steps: int = 20_000  # steps per jitted call (progress and the stopping test run between calls)
@@ -110,7 +110,7 @@ def _check_common(c, name: str) -> None:
     if not (0.0 <= q.epsilon <= 1.0 and 0.0 <= q.gamma <= 1.0 and q.lr >= 0.0):
         raise ValueError(f"{name}.qlearning needs 0 <= epsilon, gamma <= 1 and lr >= 0, got {q}")
     if hasattr(c, "options"):
-        options.discount(c.options, q.gamma)  # raises on a bad options.gamma
+        options.trace_length(c.options, q.gamma)  # raises on a bad options.gamma or trace setting
 
 
 def step_cap(c) -> int:
@@ -233,20 +233,33 @@ def load_task_results(folder: str | Path, config=None) -> TaskResults:
     )
 
 
+def _take(tree, idx: np.ndarray):
+    return jax.tree.map(lambda x: x[jnp.asarray(idx)], tree)
+
+
+def _put(tree, idx: np.ndarray, part):
+    return jax.tree.map(lambda x, y: x.at[jnp.asarray(idx)].set(y), tree, part)
+
+
 def run_lanes(
     chunk_fn: Callable, carry, consts, n_episodes: int, chunk_steps: int, cap: int, progress: bool, label: str,
     checkpoint: str | Path | None = None, signature: dict[str, Any] | None = None, checkpoint_every_s: float = 300.0,
 ):
     """Host loop shared by both agents: call the jitted chunk until every lane has `n_episodes` episodes (or the
-    step cap). chunk_fn(carry, consts) -> carry; carry.record is the lanes' EpisodeRecord. Returns
-    (carry, total_steps, timings).
+    step cap). chunk_fn(carry, consts) -> carry, both with a leading lane axis (consts may be None);
+    carry.record is the lanes' EpisodeRecord. Returns (carry, total_steps, timings); total_steps is what the
+    longest-running lane ran.
+
+    A lane that has its episodes leaves the batch: the next chunks run only the lanes still going (one compile per
+    new batch size). A lane's numbers do not depend on the batch it runs in (tested), so this only saves the steps
+    that finished lanes would have run; timings["lane_steps"] counts the steps actually run.
 
     With `checkpoint` (a file path) the lanes' whole state is written there at most every `checkpoint_every_s`
     seconds, and a call that finds the file continues from it (the chunks are deterministic, so the result equals
     an uninterrupted run's); `signature` (a JSON-like dict naming the run) must then match the one saved, and the
     file is deleted when the run finishes."""
     t0 = time.perf_counter()
-    timings = {"compile_s": 0.0, "run_s": 0.0}
+    timings = {"compile_s": 0.0, "run_s": 0.0, "lane_steps": 0, "lane_steps_run": 0}
     steps = 0
     ckpt = Path(checkpoint) if checkpoint is not None else None
     if ckpt is not None and ckpt.exists():
@@ -258,47 +271,61 @@ def run_lanes(
                              "delete it or use another output folder")
         carry = jax.tree.unflatten(treedef, [jnp.asarray(x, dtype=y.dtype)
                                              for x, y in zip(ck["leaves"], leaves, strict=True)])
-        steps, timings = int(ck["steps"]), dict(ck["timings"])
+        steps, timings = int(ck["steps"]), {**timings, **ck["timings"]}
         if progress:
             print(f"[{label}] resumed from {ckpt} at step {steps}", flush=True)
     saved = time.perf_counter()
-    resumed_at, before = steps, timings.pop("total_s_before", 0.0)
-    while steps < cap:
+    before = timings.pop("total_s_before", 0.0)
+    counts = np.array(jax.device_get(carry.record.count))  # a writable host copy
+    n_lanes = int(counts.shape[0])
+    active = np.flatnonzero(counts < n_episodes)
+    sub, sub_consts = (carry, consts) if len(active) == n_lanes else (_take(carry, active), _take(consts, active))
+    new_shape = True  # the first chunk of a batch size includes its compile
+    while steps < cap and len(active):
         tc = time.perf_counter()
-        carry = chunk_fn(carry, consts)
-        counts = np.asarray(jax.device_get(carry.record.count))
-        timings["compile_s" if steps == resumed_at else "run_s"] += time.perf_counter() - tc
+        sub = chunk_fn(sub, sub_consts)
+        sub_counts = np.asarray(jax.device_get(sub.record.count))
+        dt = time.perf_counter() - tc
+        timings["compile_s" if new_shape else "run_s"] += dt
         steps += chunk_steps
+        timings["lane_steps"] += len(active) * chunk_steps
+        if not new_shape:
+            timings["lane_steps_run"] += len(active) * chunk_steps
+        new_shape = False
+        counts[active] = sub_counts
         if progress:
             print(f"[{label}] step {steps:>9d}  episodes min {counts.min():5d} mean {counts.mean():7.1f} "
-                  f"of {n_episodes}  ({time.perf_counter() - t0:6.1f} s)", flush=True)
+                  f"of {n_episodes}  lanes running {len(active):3d}  ({time.perf_counter() - t0:6.1f} s)",
+                  flush=True)
         if counts.min() >= n_episodes:
             break
+        done = sub_counts >= n_episodes
+        if done.any():  # finished lanes leave the batch
+            carry = _put(carry, active, sub)
+            active = active[~done]
+            sub, sub_consts = _take(carry, active), _take(consts, active)
+            new_shape = True
         if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s:
+            carry = _put(carry, active, sub)
             so_far = dict(timings, total_s_before=before + time.perf_counter() - t0)
             results_io.write_checkpoint(ckpt, {"signature": signature, "steps": steps, "timings": so_far,
                                                "leaves": [np.asarray(x) for x in jax.tree.leaves(carry)]})
             saved = time.perf_counter()
+    carry = sub if len(active) == n_lanes else _put(carry, active, sub)
     timings["total_s"] = before + time.perf_counter() - t0
-    n_lanes = int(np.asarray(carry.record.count).shape[0])
-    timings["lane_steps_per_s"] = n_lanes * steps / max(timings["total_s"], 1e-9)
+    timings["lane_steps_per_s"] = timings["lane_steps"] / max(timings["total_s"], 1e-9)
     timings["steps_per_s_after_compile"] = (
-        n_lanes * (steps - chunk_steps) / timings["run_s"] if timings["run_s"] > 0 else float("nan")
+        timings["lane_steps_run"] / timings["run_s"] if timings["run_s"] > 0 else float("nan")
     )
     if ckpt is not None and ckpt.exists():
         ckpt.unlink()
     return carry, steps, timings
 
 
-# Config fields added after checkpoints were first written: left out of a signature while at their default, so
-# that a checkpoint written before the field existed still matches its run.
-_ADDED_FIELDS = {"primitives": False}
-
-
 def run_signature(config, **parts) -> dict[str, Any]:
-    """What identifies a run for its checkpoint: the config and `parts`, as plain JSON data."""
-    cfg = {k: v for k, v in config.to_dict().items() if not (k in _ADDED_FIELDS and v == _ADDED_FIELDS[k])}
-    return json.loads(json.dumps({"config": cfg, **parts}, default=str, sort_keys=True))
+    """What identifies a run for its checkpoint: the config (`identity_dict`: fields added later, at their
+    default, are left out, so a checkpoint written before they existed still matches) and `parts`, as JSON data."""
+    return json.loads(json.dumps({"config": identity_dict(config), **parts}, default=str, sort_keys=True))
 
 
 def records_to_arrays(rec: EpisodeRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -367,6 +394,23 @@ def skills_from_snapshot(snap: dict[str, np.ndarray], index: int, config: TaskCo
     return table, off, w
 
 
+def skills_digest(snapshot: str | Path | dict, indices: Sequence[int], config: TaskConfig) -> str:
+    """A hash of the skills that lanes with development seeds `indices` of `snapshot` start from (graph nodes,
+    clusters, skill slots, option values and offsets). Two settings with the same digest, config and RNG seeds
+    give the same task-phase results, so one run serves both."""
+    import hashlib
+
+    snap = read_snapshot(snapshot)
+    h = hashlib.sha1()
+    for i in indices:
+        table, off, w = skills_from_snapshot(snap, int(i), config)
+        for a in (*(table[f] for f in TABLE_FIELDS), off, w):
+            a = np.ascontiguousarray(a)
+            h.update(str((a.dtype, a.shape)).encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]]) -> Skills:
     """Stack lanes, trimming the node and option capacities to what some lane uses (a smaller nearest-node search
     and smaller value tables; nodes and skills are filled from index 0 by `options.build`)."""
@@ -404,6 +448,7 @@ class TaskState:
     top_w: jax.Array  # (n_tasks, O + n_actions, tilings, tiles)
     key: jax.Array
     record: EpisodeRecord
+    trace: traces.Trace | None = None  # the running skill's eligibility trace, only with options.trace_lambda > 0
 
 
 class TaskAgent:
@@ -429,8 +474,14 @@ class TaskAgent:
             choice=jnp.zeros((), jnp.int32), need_choice=jnp.asarray(True), s_start=s, smdp=qlearning.smdp_start(),
             option_w=skills.option_w, top_cmac=top_cmac,
             top_w=cmac.init_weights(top_cmac, self.n_choices, c.top_init_value), key=k_run,
-            record=record_init(c.n_episodes),
+            record=record_init(c.n_episodes), trace=self._empty_trace(),
         )
+
+    def _empty_trace(self) -> traces.Trace | None:
+        oc = self.config.options
+        if oc.trace_lambda <= 0:
+            return None
+        return traces.empty(options.trace_length(oc, self.config.qlearning.gamma), oc.n_tilings)
 
     def choices_available(self, table: SkillTable, cluster: jax.Array) -> jax.Array:
         """(O + n_actions,) bool: the skills starting in `cluster` (never exploration); the primitive actions
@@ -470,6 +521,7 @@ class TaskAgent:
         cluster_next = options.nearest_cluster(table, s_next)
 
         # 4. The running skill learns from its pseudo-reward only.
+        trace = st.trace
         outcome = options.outcome_in_cluster(table, opt, cluster_next)
         skill_ended = cluster_next != table.option_src[opt]
         if c.options.intra_option and c.learn_options:
@@ -480,9 +532,18 @@ class TaskAgent:
         else:
             r_o = options.pseudo_reward(outcome, c.options.step_reward, c.options.failure_reward)
             q_next = cmac.q_values(opt_cmac, st.option_w, s_next, opt)
-            y_o = qlearning.one_step_target(r_o, q_next, skill_ended, options.discount(c.options, q.gamma))
+            gamma_o = options.discount(c.options, q.gamma)
+            y_o = qlearning.one_step_target(r_o, q_next, skill_ended, gamma_o)
             lr_o = jnp.where(is_skill & c.learn_options, q.lr, 0.0)
-            option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
+            if trace is None:
+                option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
+            else:
+                # A new invocation starts with an empty trace (the last one ended with its skill).
+                trace = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), traces.clear(trace), trace)
+                visited = traces.visit(trace, opt_cmac, st.s, action, opt, c.options.trace_lambda * gamma_o,
+                                       c.options.trace_min)
+                trace = jax.tree.map(lambda a, b: jnp.where(is_skill, a, b), visited, trace)
+                option_w = traces.update(opt_cmac, st.option_w, trace, y_o - q_opt[action], lr_o)
 
         # 5. Top level: SMDP Q-learning on the external reward of this task.
         smdp = qlearning.smdp_accumulate(smdp, reward, q.gamma)
@@ -497,7 +558,7 @@ class TaskAgent:
                                                  allowed_tasks(c))
         return st.replace(
             env_state=env_state, s=s_next, cluster=cluster_next, choice=choice, need_choice=ended, s_start=s_start,
-            smdp=smdp, option_w=option_w, top_w=top_w, key=k_next, record=record,
+            smdp=smdp, option_w=option_w, top_w=top_w, key=k_next, record=record, trace=trace,
         )
 
     def _scan_chunk(self, st: TaskState, skills: Skills) -> TaskState:

@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 from imrl_jax import ops
-from imrl_jax.learn import cmac, qlearning
+from imrl_jax.learn import cmac, qlearning, traces
 
 EXPLORATION = 0  # slot of the exploration option
 
@@ -50,6 +50,11 @@ class OptionConfig:
     # leaving the source valley is worth −100, about as much as a success from rest (~−87 at 200 steps) and more
     # than any attempt with a 10 % risk of failure, so skills practised from rest learn to stay (docs/tasks.md).
     gamma: float | None = struct.field(pytree_node=False, default=None)
+    # [D] 0 = one-step Q-learning (§4.1.2, "Q-Learning"). λ > 0: a running skill learns by naive Q(λ) with
+    # replacing traces (imrl_jax.learn.traces), as MMLF's TD agents do; its trace starts empty at each invocation
+    # and drops pairs whose eligibility falls below trace_min (MMLF's default 0.1). Not with intra_option.
+    trace_lambda: float = struct.field(pytree_node=False, default=0.0, metadata={"added": True})
+    trace_min: float = struct.field(pytree_node=False, default=0.1, metadata={"added": True})
 
 
 @struct.dataclass
@@ -151,6 +156,13 @@ def discount(config: OptionConfig, gamma: float) -> float:
     if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 <= g <= 1.0:
         raise ValueError(f"options.gamma must be None or a number in [0, 1], got {config.gamma!r}")
     return float(g)
+
+
+def trace_length(config: OptionConfig, gamma: float) -> int:
+    """Entries of a skill's eligibility trace (1 = one-step learning); raises on bad trace settings."""
+    if config.trace_lambda > 0 and config.intra_option:
+        raise ValueError("options.trace_lambda > 0 does not combine with options.intra_option")
+    return traces.length_for(config.trace_lambda, discount(config, gamma), config.trace_min)
 
 
 def pseudo_reward(outcome_code, step_reward: float = -1.0, failure_reward: float = -1000.0) -> jax.Array:
