@@ -165,6 +165,31 @@ def test_choices_mask_out_exploration_and_fall_back_to_primitives_only_without_s
         assert m2[agent.n_options:].all()
 
 
+def test_cut_off_clusters_are_those_no_chain_of_skills_leads_out_of():
+    from types import SimpleNamespace
+
+    def cut(skills):
+        snap = handmade_snapshot(1, skills=skills)
+        table = {f: snap[f"table/{f}"][0] for f in T.TABLE_FIELDS}
+        return T.cut_off_clusters(ENV, SimpleNamespace(**table)).tolist()
+
+    assert cut(ADJACENT) == [False] * 4
+    assert cut(ADJACENT[:6]) == [False] * 4  # 2 -> 0 -> 1 -> 3 and 3 -> 1 -> 0 -> 2: every valley reachable
+    assert cut([(0, 1), (1, 0), (2, 3), (3, 2)]) == [True] * 4  # two islands
+    assert cut([(0, 1), (1, 0), (0, 2), (2, 0), (2, 3), (1, 3)]) == [False, False, False, True]  # 3 is a sink
+    # In the agent: with the flag, a cut-off cluster that has skills offers the primitives beside them.
+    cfg = dataclasses.replace(SMALL, primitives_where_cut_off=True)
+    for config, want in ((SMALL, False), (cfg, True)):
+        skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(1, skills=[(0, 1), (1, 0), (2, 3), (3, 2)]),
+                                                        0, config)])
+        agent = T.TaskAgent(config, int(skills.option_w.shape[1]))
+        one = jax.tree.map(lambda x: x[0], skills)
+        m = np.asarray(agent.choices_available(one.table, jnp.asarray(0), one.cut_off))
+        assert m[1 : agent.n_options].any()  # the skill 0 -> 1
+        assert bool(m[agent.n_options :].all()) == want
+        assert not np.asarray(agent.choices_available(one.table, jnp.asarray(-1), one.cut_off))[: agent.n_options].any()
+
+
 def test_a_skill_chosen_in_valley_0_starts_in_valley_0():
     snap = handmade_snapshot(1)
     skills = T.stack_skills([T.skills_from_snapshot(snap, 0, SMALL)])

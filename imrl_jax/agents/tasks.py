@@ -43,6 +43,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -73,6 +74,9 @@ class TaskConfig:
     # §4.1.3: the task policy chooses among the skills only; True also offers the 4 primitive actions everywhere,
     # as one-step choices beside the skills (the options framework's usual setting, Sutton et al. 1999) [variant]
     primitives: bool = dataclasses.field(default=False, metadata={"added": True})
+    # [D] True also offers the 4 primitives in a cluster from which no chain of skills reaches every valley (the
+    # agent would be trapped there for good: docs/tasks.md, session 8). False = only where no skill is available.
+    primitives_where_cut_off: bool = dataclasses.field(default=False, metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
     chunk_steps: int = 20_000  # steps per jitted call (progress and the stopping test run between calls)
@@ -343,6 +347,7 @@ class Skills:
     table: SkillTable
     option_offsets: jax.Array  # (O, tilings, d)
     option_w: jax.Array  # (O, n_actions, tilings, tiles)
+    cut_off: jax.Array  # (C,) bool per cluster id: no chain of skills from it reaches every valley
 
 
 def read_snapshot(snapshot: str | Path | dict) -> dict[str, np.ndarray]:
@@ -411,11 +416,36 @@ def skills_digest(snapshot: str | Path | dict, indices: Sequence[int], config: T
     return h.hexdigest()
 
 
-def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]]) -> Skills:
+def cut_off_clusters(env: MultiValley, table) -> np.ndarray:
+    """Host side: (C,) bool over the cluster ids of one lane's table (C = max id + 1): True for a cluster with nodes
+    from which no chain of valid skills (source → target cluster) reaches a cluster of every valley. A car there
+    can never get to some task's target valley over the skills alone."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    valley = cluster_valleys(env, table)
+    n = len(valley)
+    out = np.zeros(n, bool)
+    if n == 0:
+        return out
+    src, dst, ok = (np.asarray(getattr(table, f)) for f in ("option_src", "option_dst", "option_valid"))
+    keep = ok & (src >= 0) & (dst >= 0) & (src < n) & (dst < n)
+    graph = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(n, n)).tocsr()
+    reach = np.isfinite(shortest_path(graph, directed=True, unweighted=True))  # reach[i, i] is True
+    has_nodes = valley >= 0
+    for c in np.flatnonzero(has_nodes):
+        out[c] = len(set(valley[reach[c] & has_nodes].tolist())) < env.n_valleys ** 2
+    return out
+
+
+def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys: int = 2) -> Skills:
     """Stack lanes, trimming the node and option capacities to what some lane uses (a smaller nearest-node search
     and smaller value tables; nodes and skills are filled from index 0 by `options.build`)."""
     n_nodes = max(1, max(int(np.flatnonzero(t["node_valid"]).max(initial=-1)) + 1 for t, _, _ in parts))
     n_opts = max(1, max(int(np.flatnonzero(t["option_valid"]).max(initial=0)) + 1 for t, _, _ in parts))
+    env = MultiValley(n_valleys)
+    cuts = [cut_off_clusters(env, SimpleNamespace(**t)) for t, _, _ in parts]
+    n_clusters = max(1, max(len(c) for c in cuts))
     tables, offs, ws = [], [], []
     for t, off, w in parts:
         tables.append(SkillTable(
@@ -428,7 +458,11 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]]) -> Skills
         ))
         offs.append(jnp.asarray(off[:n_opts], jnp.float32))
         ws.append(jnp.asarray(w[:n_opts], jnp.float32))
-    return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws))
+    cut_off = np.zeros((len(parts), n_clusters), bool)
+    for k, c in enumerate(cuts):
+        cut_off[k, : len(c)] = c
+    return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws),
+                  cut_off=jnp.asarray(cut_off))
 
 
 # ----------------------------------------------------------------------------------------------- device
@@ -483,12 +517,16 @@ class TaskAgent:
             return None
         return traces.empty(options.trace_length(oc, self.config.qlearning.gamma), oc.n_tilings)
 
-    def choices_available(self, table: SkillTable, cluster: jax.Array) -> jax.Array:
+    def choices_available(self, table: SkillTable, cluster: jax.Array, cut_off: jax.Array | None = None) -> jax.Array:
         """(O + n_actions,) bool: the skills starting in `cluster` (never exploration); the primitive actions
-        only where there is no such skill (everywhere with `config.primitives`)."""
+        only where there is no such skill (everywhere with `config.primitives`; also where `cut_off[cluster]` with
+        `config.primitives_where_cut_off`)."""
         skills = options.available_in_cluster(table, cluster).at[options.EXPLORATION].set(False)
-        prim = jnp.broadcast_to(~jnp.any(skills) | self.config.primitives, (self.env.n_actions,))
-        return jnp.concatenate([skills, prim])
+        prim = ~jnp.any(skills) | self.config.primitives
+        if self.config.primitives_where_cut_off and cut_off is not None:
+            c = jnp.clip(cluster, 0, cut_off.shape[0] - 1)
+            prim = prim | ((cluster >= 0) & (cluster < cut_off.shape[0]) & cut_off[c])
+        return jnp.concatenate([skills, jnp.broadcast_to(prim, (self.env.n_actions,))])
 
     def agent_step(self, st: TaskState, skills: Skills) -> TaskState:
         c = self.config
@@ -502,7 +540,7 @@ class TaskAgent:
         u_choice, u_eps = u[: self.n_choices + 1], u[self.n_choices + 1 :]
 
         # 1. Choose where the last choice ended.
-        avail = self.choices_available(table, st.cluster)
+        avail = self.choices_available(table, st.cluster, skills.cut_off)
         q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, task)
         chosen = qlearning.epsilon_greedy_u(u_choice, q_top, q.epsilon, avail)
         choice = jnp.where(st.need_choice, chosen, st.choice)
@@ -548,7 +586,7 @@ class TaskAgent:
         # 5. Top level: SMDP Q-learning on the external reward of this task.
         smdp = qlearning.smdp_accumulate(smdp, reward, q.gamma)
         ended = jnp.where(is_skill, skill_ended, True) | terminated | truncated
-        avail_next = self.choices_available(table, cluster_next)
+        avail_next = self.choices_available(table, cluster_next, skills.cut_off)
         q_top_next = cmac.q_values(st.top_cmac, st.top_w, s_next, task)
         y_top = qlearning.smdp_target(smdp, q_top_next, terminated, avail_next)
         top_w = cmac.update(st.top_cmac, st.top_w, s_start, choice, y_top, jnp.where(ended, q.lr, 0.0), task)
@@ -598,7 +636,7 @@ def run_tasks_batch(
         parts += [skills_from_snapshot(snap, i, config, name) for i in idx]
         keys += [jax.random.PRNGKey(s) for s in seeds]
         sizes.append(seeds)
-    skills = stack_skills(parts)
+    skills = stack_skills(parts, config.n_valleys)
     agent = TaskAgent(config, int(skills.option_w.shape[1]))
     carry = jax.vmap(agent.init)(jnp.stack(keys), skills)
     signature = run_signature(config, labels=labels, sources=[
