@@ -42,8 +42,8 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 from types import SimpleNamespace
+from typing import Any
 
 import jax
 import jax.numpy as jnp
