@@ -256,11 +256,8 @@ class DevelopmentAgent:
             if trace is None:
                 option_w = cmac.update(st.option_cmac, st.option_w, st.s, action, y_o, lr_o, option)
             else:
-                # Each invocation starts with an empty trace; the exploration option leaves it alone.
-                trace = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), traces.clear(trace), trace)
-                visited = traces.visit(trace, st.option_cmac, st.s, action, option,
-                                       c.options.trace_lambda * gamma_o, c.options.trace_min)
-                trace = jax.tree.map(lambda a, b: jnp.where(is_skill, a, b), visited, trace)
+                trace = traces.skill_step(trace, st.option_cmac, st.s, action, option, st.need_choice, is_skill,
+                                          c.options.trace_lambda * gamma_o, c.options.trace_min)
                 option_w = traces.update(st.option_cmac, st.option_w, trace, y_o - q_opt[action], lr_o)
 
         # 5. Intrinsic reward of the transition under the executing option, then store it.

@@ -576,11 +576,8 @@ class TaskAgent:
             if trace is None:
                 option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
             else:
-                # A new invocation starts with an empty trace (the last one ended with its skill).
-                trace = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), traces.clear(trace), trace)
-                visited = traces.visit(trace, opt_cmac, st.s, action, opt, c.options.trace_lambda * gamma_o,
-                                       c.options.trace_min)
-                trace = jax.tree.map(lambda a, b: jnp.where(is_skill, a, b), visited, trace)
+                trace = traces.skill_step(trace, opt_cmac, st.s, action, opt, st.need_choice, is_skill,
+                                          c.options.trace_lambda * gamma_o, c.options.trace_min)
                 option_w = traces.update(opt_cmac, st.option_w, trace, y_o - q_opt[action], lr_o)
 
         # 5. Top level: SMDP Q-learning on the external reward of this task.

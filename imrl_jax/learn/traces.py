@@ -80,6 +80,15 @@ def visit(trace: Trace, params: cmac.CMACParams, state: jax.Array, action, codin
                  live=jnp.concatenate([jnp.ones((1, idx.shape[0]), bool), live[:-1]]))
 
 
+def skill_step(trace: Trace, params: cmac.CMACParams, state: jax.Array, action, coding, new_invocation,
+               running, decay: float, min_value: float) -> Trace:
+    """A running skill's trace after one step: emptied when the skill was just invoked (`new_invocation`), then
+    `visit`ed where `running` (a skill, not the exploration option or a primitive, acts)."""
+    trace = jax.tree.map(lambda a, b: jnp.where(new_invocation, a, b), clear(trace), trace)
+    visited = visit(trace, params, state, action, coding, decay, min_value)
+    return jax.tree.map(lambda a, b: jnp.where(running, a, b), visited, trace)
+
+
 def feature_eligibility(trace: Trace) -> jax.Array:
     """(L, T) eligibility per stored tile: e_k, or 0 where a more recent entry holds the same tile of the same
     coding and action (replacing traces per feature)."""
