@@ -10,6 +10,7 @@ import pytest
 
 from imrl_jax.agents.flat import FlatAgent, FlatConfig, run_flat
 from imrl_jax.envs.multivalley import EnvParams
+from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac
 
 # An easy pair of tasks, (0, 1) and (1, 0): reach the neighbouring valley at any speed (a mountain-car crossing);
@@ -56,6 +57,20 @@ def test_trace_step_spreads_the_correction_over_the_recent_pairs():
     q_next = np.asarray(cmac.q_values(last.w_cmac, prev.w, last.s, task))
     assert q_new == pytest.approx(-1.0 + 0.99 * q_next.max(), abs=1e-4)
     assert not np.array_equal(np.asarray(last.w), np.asarray(prev.w))
+
+
+def test_after_a_timeout_reset_the_flat_agent_continues_from_the_reset_state():
+    cfg = FlatConfig(n_episodes=2, chunk_steps=10, timeout_reset=True, env=EnvParams(max_steps_in_episode=3))
+    agent = FlatAgent(cfg)
+    step = jax.jit(agent.agent_step)
+    st = agent.init(jax.random.PRNGKey(2))
+    for _ in range(3):
+        st = step(st)
+    assert int(st.record.count) == 1 and not bool(st.record.solved[0])
+    np.testing.assert_array_equal(np.asarray(st.env_state.velocity), 0.0)
+    start = int(agent.env.tasks[int(st.env_state.task), 0])
+    assert bool(agent.env.in_floor(st.env_state.position, start))
+    np.testing.assert_allclose(np.asarray(st.s), np.asarray(scale(agent.env.get_obs(st.env_state), agent.bounds)))
 
 
 def test_one_step_is_the_q_learning_update():

@@ -104,6 +104,46 @@ def test_timeout_draws_from_the_valley_the_car_is_in_even_off_its_floor():
     assert int(rec.count) == 1 and int(rec.lengths[0]) == 5 and not bool(rec.solved[0])
 
 
+def test_timeout_reset_puts_the_car_at_rest_in_the_floor_of_any_task_success_still_stays():
+    params = EnvParams(max_steps_in_episode=5)
+    task = _task_index(0, 1)
+    pos = [np.asarray(ENV.valley_centre(2))[0] + 0.7, np.asarray(ENV.valley_centre(2))[1] - 0.7]  # valley 2, off floor
+    st = _state(pos, [0.01, -0.02], task, time=4)
+    _, st2, _, term, trunc, _ = ENV.step(None, st, jnp.asarray(0), params)
+    assert bool(trunc) and not bool(term)
+
+    def after(k):
+        new, rec, ended = T.continue_protocol(ENV, k, st2, term, trunc, T.record_init(2), reset_after_timeout=True,
+                                              params=params)
+        return new, rec.count, ended
+
+    new, count, ended = jax.vmap(after)(jax.random.split(jax.random.PRNGKey(0), 1200))
+    assert np.all(np.asarray(ended)) and np.all(np.asarray(count) == 1)
+    tasks = np.asarray(new.task)
+    start = ENV.tasks[tasks, 0]
+    # Every task can follow, not only those of valley 2 where the car was: 12 equally likely, 100 each (sd ≈ 9.6).
+    counts = np.bincount(tasks, minlength=ENV.n_tasks)
+    assert np.all(np.abs(counts - 100) < 5 * 9.6), counts
+    np.testing.assert_array_equal(np.asarray(new.velocity), 0.0)
+    assert np.all(np.asarray(new.time) == 0)
+    inside = jax.vmap(lambda p, v: ENV.in_floor(p, v, params))(new.position, jnp.asarray(start))
+    assert np.all(np.asarray(inside))
+    # The reset positions spread over the whole floor (uniform on centre ± half width per axis).
+    rel = np.asarray(new.position) - np.asarray(jax.vmap(ENV.valley_centre)(jnp.asarray(start)))
+    assert np.all(np.abs(rel) <= params.floor_half_width + 1e-5)
+    assert np.abs(rel.mean(0)).max() < 0.05 and rel.std(0).min() > 0.8 * params.floor_half_width / np.sqrt(3)
+
+    # A success with the flag: the car stays, the next task starts in the success valley.
+    centre = np.asarray(ENV.valley_centre(1))
+    st = _state(centre, [0.0, 0.0], task, time=4)
+    _, st2, _, term, trunc, _ = ENV.step(None, st, jnp.asarray(1), params)
+    assert bool(term)  # solved on the last allowed step: a success, not a timeout
+    new, rec, _ = T.continue_protocol(ENV, jax.random.PRNGKey(1), st2, term, trunc, T.record_init(2),
+                                      reset_after_timeout=True, params=params)
+    np.testing.assert_array_equal(np.asarray(new.position), np.asarray(st2.position))
+    assert int(ENV.tasks[int(new.task), 0]) == 1 and bool(rec.solved[0])
+
+
 def test_next_task_is_uniform_among_the_tasks_of_the_current_valley():
     keys = jax.random.split(jax.random.PRNGKey(0), 6000)
     table = jnp.asarray(ENV.tasks)
@@ -276,6 +316,29 @@ def test_a_running_skill_learns_by_q_lambda_and_each_invocation_starts_a_new_tra
     assert changed == stored
     st = step(st.replace(need_choice=jnp.asarray(True)), one)  # a new invocation
     assert float(st.trace.e[0]) == 1.0 and np.all(np.asarray(st.trace.e[1:]) == 0)
+
+
+def test_after_a_timeout_reset_the_skill_agent_starts_from_the_new_state_and_its_cluster():
+    from imrl_jax.learn import options
+
+    cfg = dataclasses.replace(SMALL, timeout_reset=True, env=EnvParams(max_steps_in_episode=4))
+    one = jax.tree.map(lambda x: x[0], T.stack_skills([T.skills_from_snapshot(handmade_snapshot(1), 0, cfg)]))
+    agent = T.TaskAgent(cfg, int(one.option_w.shape[0]))
+    step = jax.jit(agent.agent_step)
+    seen = 0
+    for seed in range(6):
+        st = agent.init(jax.random.PRNGKey(seed), one)
+        for _ in range(4):  # from rest no task is solved within 4 steps: the 4th step times out
+            prev, st = st, step(st, one)
+        assert int(st.record.count) == 1 and not bool(st.record.solved[0])
+        np.testing.assert_array_equal(np.asarray(st.env_state.velocity), 0.0)
+        start = int(ENV.tasks[int(st.env_state.task), 0])
+        assert bool(ENV.in_floor(st.env_state.position, start)) and int(st.env_state.time) == 0
+        np.testing.assert_allclose(np.asarray(st.s), np.asarray(scale(ENV.get_obs(st.env_state), ENV.bounds)))
+        assert int(st.cluster) == int(options.nearest_cluster(one.table, st.s)) == start  # clusters = valleys here
+        assert bool(st.need_choice)
+        seen += start != int(ENV.tasks[int(prev.env_state.task), 0])
+    assert seen > 0  # some resets moved the car to another valley
 
 
 @pytest.fixture(scope="module")

@@ -22,6 +22,7 @@ from imrl_jax.agents.tasks import (
     allowed_tasks,
     continue_protocol,
     first_task,
+    protocol_uniforms,
     record_init,
     records_to_arrays,
     run_lanes,
@@ -52,6 +53,9 @@ class FlatConfig:
     # [D] 0 = one-step Q-learning, the paper's "Q-Learning" (§4.1.2). λ > 0: naive Q(λ) with replacing traces, as
     # MMLF's TD agents learn (imrl_jax.learn.traces; docs/tasks.md gives the evidence); pairs whose eligibility
     # (λγ)^k falls below trace_min (MMLF's default 0.1) are dropped.
+    # as TaskConfig.timeout_reset: False = after a timeout the car stays (ALGORITHMS.md §1 [D]); True = any task,
+    # the car reset to rest in its start floor
+    timeout_reset: bool = dataclasses.field(default=False, metadata={"added": True})
     trace_lambda: float = dataclasses.field(default=0.0, metadata={"added": True})
     trace_min: float = dataclasses.field(default=0.1, metadata={"added": True})
 
@@ -105,13 +109,24 @@ class FlatAgent:
             record=record_init(c.n_episodes), trace=trace,
         )
 
-    def agent_step(self, st: FlatState) -> FlatState:
+    @property
+    def n_uniforms(self) -> int:
+        """Uniform variates one step uses: the ε-greedy draw and the protocol's."""
+        return self.env.n_actions + 1 + protocol_uniforms(self.env)
+
+    def agent_step(self, st: FlatState, u: jax.Array | None = None) -> FlatState:
+        """One step of one lane. u: the step's (n_uniforms,) variates; None draws them from st.key (advancing it)."""
         c = self.config
         q = c.qlearning
-        k_next, k_eps, k_task = jax.random.split(st.key, 3)
+        if u is None:
+            k_next, k_u = jax.random.split(st.key)
+            u = jax.random.uniform(k_u, (self.n_uniforms,))
+        else:
+            k_next = st.key
+        n_a = self.env.n_actions + 1
         task = st.env_state.task
         q_s = cmac.q_values(st.w_cmac, st.w, st.s, task)
-        action = qlearning.epsilon_greedy(k_eps, q_s, q.epsilon)
+        action = qlearning.epsilon_greedy_u(u[:n_a], q_s, q.epsilon)
         obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
         s_next = scale(obs, self.bounds)
         y = qlearning.one_step_target(reward, cmac.q_values(st.w_cmac, st.w, s_next, task), terminated, q.gamma)
@@ -121,16 +136,19 @@ class FlatAgent:
         else:
             trace = traces.visit(trace, st.w_cmac, st.s, action, task, c.trace_lambda * q.gamma, c.trace_min)
             w = traces.update(st.w_cmac, st.w, trace, y - q_s[action], q.lr)
-        env_state, record, ended = continue_protocol(self.env, k_task, env_state, terminated, truncated, st.record,
-                                                     allowed_tasks(c))
+        env_state, record, ended = continue_protocol(self.env, None, env_state, terminated, truncated, st.record,
+                                                     allowed_tasks(c), u[n_a:], c.timeout_reset, self.params)
+        if c.timeout_reset:
+            s_next = jnp.where(truncated & ~terminated, scale(self.env.get_obs(env_state), self.bounds), s_next)
         if trace is not None:
             # MMLF clears the traces when an episode starts; here the next task also has another coding.
             trace = jax.tree.map(lambda a, b: jnp.where(ended, a, b), traces.clear(trace), trace)
         return st.replace(env_state=env_state, s=s_next, w=w, key=k_next, record=record, trace=trace)
 
     def _scan_chunk(self, st: FlatState, _unused) -> FlatState:
-        st, _ = jax.lax.scan(lambda carry, _: (self.agent_step(carry), None), st, None,
-                             length=self.config.chunk_steps)
+        key, k_chunk = jax.random.split(st.key)  # one threefry call for the chunk's variates (tasks.TaskAgent)
+        us = jax.random.uniform(k_chunk, (self.config.chunk_steps, self.n_uniforms))
+        st, _ = jax.lax.scan(lambda carry, u: (self.agent_step(carry, u), None), st.replace(key=key), us)
         return st
 
     def run_chunk(self, st: FlatState, consts=None) -> FlatState:

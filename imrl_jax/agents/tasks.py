@@ -9,19 +9,22 @@ Continuing protocol (ALGORITHMS.md §1, shared with the flat baseline in `imrl_j
   * after a success the car stays where it is and the next task is drawn uniformly among the tasks that start in
     the valley the car is in (the success valley);
   * after `max_episode_steps` = 10⁴ steps without success the episode is interrupted, the car stays, and the next
-    task is drawn uniformly among the tasks that start in the car's current valley (`valley_index`, floor or not).
+    task is drawn uniformly among the tasks that start in the car's current valley (`valley_index`, floor or not);
+    with `timeout_reset` (a reading of the paper's "a new task was chosen at random", docs/tasks.md session 9) the
+    next task is drawn among all tasks and the car is put at rest in its start floor, as at the start.
 
 The skill agent (`run_tasks`), one step for one lane (a lane = one development seed's snapshot × one RNG seed):
   1. where the last choice ended: choose ε-greedily among the choices available at s on the task's own top-level
      CMAC (one (5, 5, 3, 3) × 10 coding per task, init 0): the skills whose source cluster is c(s); the exploration
      option (slot 0) is removed;
   2. the choice acts: a skill ε-greedily on its option CMAC, a primitive fallback (below) its action;
-  3. the domain steps; c(s') is the one nearest-node search of the step (cached for the next step);
+  3. the domain steps, and the protocol (below) starts the next episode if this one ended; c(s') is the one
+     nearest-node search of the step (cached for the next step);
   4. the running skill learns from its pseudo-reward only (one-step Q-learning, lr 1, as in development step 4);
   5. the top level accumulates the discounted external reward and makes an SMDP Q-learning update of
      Q_task(s_start, choice) when the choice ends or the episode ends (no bootstrap after a success; a timeout
      bootstraps, it is not a terminal state);
-  6. the protocol above; an episode end forces a new choice.
+  6. an episode end forces a new choice.
 No motivation, no discovery: the graph, clusters and skill table are frozen.
 
 Primitive fallback [D]: a state whose cluster has no skill (a cluster too small to be established, or a valley whose
@@ -77,6 +80,10 @@ class TaskConfig:
     # [D] True also offers the 4 primitives in a cluster from which no chain of skills reaches every valley (the
     # agent would be trapped there for good: docs/tasks.md, session 8). False = only where no skill is available.
     primitives_where_cut_off: bool = dataclasses.field(default=False, metadata={"added": True})
+    # §4.1.3 "after 10⁴ steps ... a new task was chosen at random": False = the car stays and the task is drawn
+    # among those starting in its valley (ALGORITHMS.md §1 [D]); True = any task, the car reset to rest in its start
+    # floor (docs/tasks.md, session 9: no lane stays trapped where its skills cannot take it)
+    timeout_reset: bool = dataclasses.field(default=False, metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
     chunk_steps: int = 20_000  # steps per jitted call (progress and the stopping test run between calls)
@@ -103,6 +110,8 @@ def _check_common(c, name: str) -> None:
             raise ValueError(f"{name}.{f} must be a positive integer, got {v!r}")
     if c.n_valleys < 2:
         raise ValueError(f"{name}.n_valleys must be >= 2 (with one valley there are no tasks), got {c.n_valleys}")
+    if not isinstance(c.timeout_reset, bool):
+        raise TypeError(f"{name}.timeout_reset must be True or False, got {c.timeout_reset!r}")
     if isinstance(c.max_total_steps, bool) or not isinstance(c.max_total_steps, int) or c.max_total_steps < 0:
         raise ValueError(f"{name}.max_total_steps must be an integer >= 0, got {c.max_total_steps!r}")
     n_tasks = MultiValley(c.n_valleys).n_tasks
@@ -167,10 +176,14 @@ def draw_task(
 
     allowed (T,) bool restricts the draw to a subset of the tasks (`task_subset` of the configs); when no allowed
     task starts in `valley`, the draw is uniform among all allowed tasks."""
+    return draw_task_u(jax.random.uniform(key, (task_table.shape[0],)), task_table, valley, allowed)
+
+
+def draw_task_u(u: jax.Array, task_table: jax.Array, valley: jax.Array, allowed: jax.Array | None = None) -> jax.Array:
+    """`draw_task` from given uniform variates u (T,) (the hot loops draw a chunk's variates in one call)."""
     mask = task_table[:, 0] == valley
     if allowed is not None:
         mask = jnp.where(jnp.any(mask & allowed), mask & allowed, allowed)
-    u = jax.random.uniform(key, mask.shape)
     return jnp.argmax(jnp.where(mask, u, -1.0)).astype(jnp.int32)
 
 
@@ -185,16 +198,40 @@ def first_task(
     return env.reset(k_pos, params, task)
 
 
+def protocol_uniforms(env: MultiValley) -> int:
+    """Uniform variates `continue_protocol` takes per step: the next task's draw (T) and a reset position (2)."""
+    return env.n_tasks + 2
+
+
 def continue_protocol(
-    env: MultiValley, key: jax.Array, env_state: EnvState, terminated, truncated, rec: EpisodeRecord,
-    allowed: jax.Array | None = None,
+    env: MultiValley, key: jax.Array | None, env_state: EnvState, terminated, truncated, rec: EpisodeRecord,
+    allowed: jax.Array | None = None, u: jax.Array | None = None, reset_after_timeout: bool = False,
+    params: EnvParams | None = None,
 ) -> tuple[EnvState, EpisodeRecord, jax.Array]:
-    """After a step: record a finished episode and, if one ended, draw the next task among those starting in the
-    car's valley without moving the car (ALGORITHMS.md §1). Returns (env_state, record, episode_ended)."""
+    """After a step: record a finished episode and, if one ended, start the next (ALGORITHMS.md §1).
+    Returns (env_state, record, episode_ended).
+
+    After a success the car stays and the next task is drawn among those starting in its valley. After a timeout
+    the same, unless `reset_after_timeout`: then the next task is drawn among all (allowed) tasks and the car is put
+    at rest at a uniformly random point of that task's start floor, as `MultiValley.reset` does (the paper: "a new
+    task was chosen at random"; docs/tasks.md, session 9). u: the step's `protocol_uniforms(env)` variates in place
+    of `key` (which may then be None)."""
     ended = terminated | truncated
     rec = record_episode(rec, ended, env_state.time, env_state.task, terminated)
-    nxt = draw_task(key, jnp.asarray(env.tasks), env.valley_index(env_state.position), allowed)
+    if u is None:
+        u = jax.random.uniform(key, (protocol_uniforms(env),))
+    u_task, u_pos = u[: env.n_tasks], u[env.n_tasks : env.n_tasks + 2]
+    table = jnp.asarray(env.tasks)
+    nxt = draw_task_u(u_task, table, env.valley_index(env_state.position), allowed)
     switched = env.set_task(env_state, nxt)
+    if reset_after_timeout:
+        allowed = jnp.ones((env.n_tasks,), bool) if allowed is None else allowed
+        fresh = jnp.argmax(jnp.where(allowed, u_task, -1.0)).astype(jnp.int32)
+        half = (params or env.default_params).floor_half_width
+        position = env.valley_centre(table[fresh, 0]) + (2.0 * u_pos - 1.0) * half
+        reset = EnvState(position=position.astype(env_state.position.dtype), velocity=jnp.zeros_like(
+            env_state.velocity), time=jnp.zeros((), jnp.int32), task=fresh)
+        switched = jax.tree.map(lambda a, b: jnp.where(truncated & ~terminated, a, b), reset, switched)
     env_state = jax.tree.map(lambda a, b: jnp.where(ended, a, b), switched, env_state)
     return env_state, rec, ended
 
@@ -528,16 +565,26 @@ class TaskAgent:
             prim = prim | ((cluster >= 0) & (cluster < cut_off.shape[0]) & cut_off[c])
         return jnp.concatenate([skills, jnp.broadcast_to(prim, (self.env.n_actions,))])
 
-    def agent_step(self, st: TaskState, skills: Skills) -> TaskState:
+    @property
+    def n_uniforms(self) -> int:
+        """Uniform variates one step uses: the choice's ε-greedy draw, the action's, the protocol's."""
+        return self.n_choices + 1 + self.env.n_actions + 1 + protocol_uniforms(self.env)
+
+    def agent_step(self, st: TaskState, skills: Skills, u: jax.Array | None = None) -> TaskState:
+        """One step of one lane. u: the step's (n_uniforms,) uniform variates; None draws them from st.key (and
+        advances it), as a caller stepping by hand would; the chunks draw a whole chunk's variates at once."""
         c = self.config
         q = c.qlearning
         table = skills.table
         opt_cmac = cmac.CMACParams(skills.option_offsets, c.options.resolutions, c.options.n_tilings)
-        k_next, k_u, k_task = jax.random.split(st.key, 3)
+        if u is None:
+            k_next, k_u = jax.random.split(st.key)
+            u = jax.random.uniform(k_u, (self.n_uniforms,))
+        else:
+            k_next = st.key
         task = st.env_state.task
-        # Both ε-greedy draws of this step from one call (each call is a loop of its own on CPU).
-        u = jax.random.uniform(k_u, (self.n_choices + self.env.n_actions + 2,))
-        u_choice, u_eps = u[: self.n_choices + 1], u[self.n_choices + 1 :]
+        n_c, n_a = self.n_choices + 1, self.env.n_actions + 1
+        u_choice, u_eps, u_protocol = u[:n_c], u[n_c : n_c + n_a], u[n_c + n_a :]
 
         # 1. Choose where the last choice ended.
         avail = self.choices_available(table, st.cluster, skills.cut_off)
@@ -556,7 +603,20 @@ class TaskAgent:
         # 3. The domain steps.
         obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
         s_next = scale(obs, self.bounds)
-        cluster_next = options.nearest_cluster(table, s_next)
+        # The protocol (6) runs before the search: after a timeout with `timeout_reset` the car is elsewhere, and one
+        # search per step (a sixth of the step) serves the state the next step starts from.
+        env_state, record, _ = continue_protocol(self.env, None, env_state, terminated, truncated, st.record,
+                                                 allowed_tasks(c), u_protocol, c.timeout_reset, self.params)
+        if c.timeout_reset:
+            reset = truncated & ~terminated
+            s_after = jnp.where(reset, scale(self.env.get_obs(env_state), self.bounds), s_next)
+            cluster_after = options.nearest_cluster(table, s_after)
+            # The step that timed out learns as if s' were still in c(s): s' is one step from s, and this is one
+            # step in 10⁴.
+            cluster_next = jnp.where(reset, st.cluster, cluster_after)
+        else:
+            s_after = s_next
+            cluster_after = cluster_next = options.nearest_cluster(table, s_next)
 
         # 4. The running skill learns from its pseudo-reward only.
         trace = st.trace
@@ -588,17 +648,16 @@ class TaskAgent:
         y_top = qlearning.smdp_target(smdp, q_top_next, terminated, avail_next)
         top_w = cmac.update(st.top_cmac, st.top_w, s_start, choice, y_top, jnp.where(ended, q.lr, 0.0), task)
 
-        # 6. The continuing protocol.
-        env_state, record, _ = continue_protocol(self.env, k_task, env_state, terminated, truncated, st.record,
-                                                 allowed_tasks(c))
         return st.replace(
-            env_state=env_state, s=s_next, cluster=cluster_next, choice=choice, need_choice=ended, s_start=s_start,
+            env_state=env_state, s=s_after, cluster=cluster_after, choice=choice, need_choice=ended, s_start=s_start,
             smdp=smdp, option_w=option_w, top_w=top_w, key=k_next, record=record, trace=trace,
         )
 
     def _scan_chunk(self, st: TaskState, skills: Skills) -> TaskState:
-        st, _ = jax.lax.scan(lambda carry, _: (self.agent_step(carry, skills), None), st, None,
-                             length=self.config.chunk_steps)
+        # One threefry call for the whole chunk's variates: per step, the calls were a fifth of the step (measured).
+        key, k_chunk = jax.random.split(st.key)
+        us = jax.random.uniform(k_chunk, (self.config.chunk_steps, self.n_uniforms))
+        st, _ = jax.lax.scan(lambda carry, u: (self.agent_step(carry, skills, u), None), st.replace(key=key), us)
         return st
 
     def run_chunk(self, st: TaskState, skills: Skills) -> TaskState:
