@@ -5,6 +5,13 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
     python experiments/fig7_tasks.py --quick                  # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
     python experiments/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
 
+The settings of the last whole Figure 7 (docs/tasks.md, session 9): discount 0.999 for every learner of the task
+phase and the skills, and after a timeout a fresh task from rest in its start floor:
+
+    python experiments/fig7_tasks.py --dev-set options.gamma=0.999 --task-set options.gamma=0.999 \
+        --task-set qlearning.gamma=0.999 --flat-set qlearning.gamma=0.999 \
+        --task-set timeout_reset=true --flat-set timeout_reset=true --out results/fig7_reset
+
 Development snapshots come from imrl_jax.agents.development.run_or_load (cached under --runs); each task-phase run
 is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
 --out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
