@@ -50,12 +50,12 @@ class FlatConfig:
     chunk_steps: int = 20_000  # steps per jitted call
     max_total_steps: int = 0  # safety cap on steps per lane; 0 = n_episodes × max_episode_steps
     task_subset: tuple[int, ...] = ()  # task indices in play; () = all 12 (§4.1.3); a subset is for tests
-    # [D] 0 = one-step Q-learning, the paper's "Q-Learning" (§4.1.2). λ > 0: naive Q(λ) with replacing traces, as
-    # MMLF's TD agents learn (imrl_jax.learn.traces; docs/tasks.md gives the evidence); pairs whose eligibility
-    # (λγ)^k falls below trace_min (MMLF's default 0.1) are dropped.
     # as TaskConfig.timeout_reset: False = after a timeout the car stays (ALGORITHMS.md §1 [D]); True = any task,
     # the car reset to rest in its start floor
     timeout_reset: bool = dataclasses.field(default=False, metadata={"added": True})
+    # [D] 0 = one-step Q-learning, the paper's "Q-Learning" (§4.1.2). λ > 0: naive Q(λ) with replacing traces, as
+    # MMLF's TD agents learn (imrl_jax.learn.traces; docs/tasks.md gives the evidence); pairs whose eligibility
+    # (λγ)^k falls below trace_min (MMLF's default 0.1) are dropped.
     trace_lambda: float = dataclasses.field(default=0.0, metadata={"added": True})
     trace_min: float = dataclasses.field(default=0.1, metadata={"added": True})
 

@@ -192,10 +192,13 @@ def first_task(
 ) -> tuple[jax.Array, EnvState]:
     """Start of the task phase: a uniformly random (allowed) task, the car at rest in its start floor."""
     k_task, k_pos = jax.random.split(key)
-    allowed = jnp.ones((env.n_tasks,), bool) if allowed is None else allowed
-    u = jax.random.uniform(k_task, (env.n_tasks,))
-    task = jnp.argmax(jnp.where(allowed, u, -1.0)).astype(jnp.int32)
-    return env.reset(k_pos, params, task)
+    return env.reset(k_pos, params, any_task_u(jax.random.uniform(k_task, (env.n_tasks,)), allowed))
+
+
+def any_task_u(u: jax.Array, allowed: jax.Array | None = None) -> jax.Array:
+    """A task drawn uniformly among the allowed (T,) ones (all when None) from uniform variates u (T,): () int32."""
+    allowed = jnp.ones(u.shape, bool) if allowed is None else allowed
+    return jnp.argmax(jnp.where(allowed, u, -1.0)).astype(jnp.int32)
 
 
 def protocol_uniforms(env: MultiValley) -> int:
@@ -221,16 +224,10 @@ def continue_protocol(
     if u is None:
         u = jax.random.uniform(key, (protocol_uniforms(env),))
     u_task, u_pos = u[: env.n_tasks], u[env.n_tasks : env.n_tasks + 2]
-    table = jnp.asarray(env.tasks)
-    nxt = draw_task_u(u_task, table, env.valley_index(env_state.position), allowed)
+    nxt = draw_task_u(u_task, jnp.asarray(env.tasks), env.valley_index(env_state.position), allowed)
     switched = env.set_task(env_state, nxt)
     if reset_after_timeout:
-        allowed = jnp.ones((env.n_tasks,), bool) if allowed is None else allowed
-        fresh = jnp.argmax(jnp.where(allowed, u_task, -1.0)).astype(jnp.int32)
-        half = (params or env.default_params).floor_half_width
-        position = env.valley_centre(table[fresh, 0]) + (2.0 * u_pos - 1.0) * half
-        reset = EnvState(position=position.astype(env_state.position.dtype), velocity=jnp.zeros_like(
-            env_state.velocity), time=jnp.zeros((), jnp.int32), task=fresh)
+        _, reset = env.reset_u(u_pos, params or env.default_params, any_task_u(u_task, allowed))
         switched = jax.tree.map(lambda a, b: jnp.where(truncated & ~terminated, a, b), reset, switched)
     env_state = jax.tree.map(lambda a, b: jnp.where(ended, a, b), switched, env_state)
     return env_state, rec, ended

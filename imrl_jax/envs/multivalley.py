@@ -150,12 +150,17 @@ class MultiValley:
     ) -> tuple[jax.Array, EnvState]:
         """Developmental mode (task = -1): at rest at the centre of valley 0. Task mode: at rest at a
         uniformly random point of the start valley's floor."""
+        return self.reset_u(jax.random.uniform(key, (2,)), params, task)
+
+    def reset_u(
+        self, u: jax.Array, params: EnvParams, task: jax.Array | int = -1
+    ) -> tuple[jax.Array, EnvState]:
+        """`reset` from two uniform variates u (2,) in [0, 1) in place of a key (hot loops draw theirs in bulk)."""
         self.check_task(task)
         task = jnp.asarray(task, dtype=jnp.int32)
         start_valley = jnp.asarray(self._task_table)[jnp.maximum(task, 0), 0]
-        offset = jax.random.uniform(
-            key, (2,), minval=-params.floor_half_width, maxval=params.floor_half_width
-        )
+        low, high = jnp.float32(-params.floor_half_width), jnp.float32(params.floor_half_width)
+        offset = jnp.maximum(low, jnp.asarray(u, jnp.float32) * (high - low) + low)  # as jax.random.uniform scales
         centre = self.valley_centre(start_valley)
         position = jnp.where(task >= 0, centre + offset, self.valley_centre(0))
         state = EnvState(
