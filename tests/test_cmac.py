@@ -51,9 +51,10 @@ def test_initial_q_is_init_value():
     np.testing.assert_allclose(np.asarray(q), -100.0, rtol=1e-6)
 
 
-def test_q_after_update_sequence_matches_reference():
+@pytest.mark.parametrize("action_last", [False, True])
+def test_q_after_update_sequence_matches_reference(action_last):
     n_codings, n_actions, init = 3, 4, -100.0
-    p = cmac.make(jax.random.key(3), RES, T, n_codings=n_codings)
+    p = cmac.make(jax.random.key(3), RES, T, n_codings=n_codings, action_last=action_last)
     w = cmac.init_weights(p, n_actions, init)
     ref = {}  # (c, a, t, tile) -> weight; missing = init / T
 
@@ -115,10 +116,11 @@ def test_memory_per_coding_and_bad_input():
         cmac.init_weights(p, 0, 0.0)
 
 
-def test_q_values_all_and_update_all_match_single_coding_calls():
+@pytest.mark.parametrize("action_last", [False, True])
+def test_q_values_all_and_update_all_match_single_coding_calls(action_last):
     """The all-codings forms equal a loop of single-coding calls; a coding with lr 0 is left untouched."""
     n_codings, n_actions = 5, 4
-    params = cmac.make(jax.random.key(3), RES, T, n_codings=n_codings)
+    params = cmac.make(jax.random.key(3), RES, T, n_codings=n_codings, action_last=action_last)
     rng = np.random.default_rng(0)
     w = jnp.asarray(rng.normal(size=cmac.init_weights(params, n_actions, 0.0).shape).astype(np.float32))
     s = jnp.asarray(rng.random(4).astype(np.float32))
@@ -137,3 +139,38 @@ def test_q_values_all_and_update_all_match_single_coding_calls():
     np.testing.assert_array_equal(got[3], np.asarray(w)[3])
     # lr 1: Q(s, 2) of coding 0 becomes its target
     assert abs(float(cmac.q_values(params, jnp.asarray(got), s, 0)[2]) - float(targets[0])) < 1e-4
+
+
+def test_the_action_last_layout_holds_the_same_values_and_learns_the_same():
+    """to_action_last moves the action axis last; lookups and updates in either layout agree bit for bit, and the
+    weight (c, a, t, tile) of one layout sits at [c, t, tile, a] of the other."""
+    p = cmac.make(jax.random.key(6), RES, T, n_codings=3)
+    q = cmac.make(jax.random.key(6), RES, T, n_codings=3, action_last=True)
+    np.testing.assert_array_equal(np.asarray(p.offsets), np.asarray(q.offsets))  # the layout does not touch offsets
+    assert cmac.init_weights(q, 5, 0.0).shape == (3, T, p.tiles_per_tiling, 5)
+    rng = np.random.default_rng(2)
+    w = jnp.asarray(rng.normal(size=(3, 5, T, p.tiles_per_tiling)).astype(np.float32))
+    v = cmac.to_action_last(w)
+    assert v.shape == (3, T, p.tiles_per_tiling, 5) and float(v[2, 7, 100, 4]) == float(w[2, 4, 7, 100])
+    for _ in range(20):
+        s = jnp.asarray(rng.random(4).astype(np.float32))
+        c, a = int(rng.integers(3)), int(rng.integers(5))
+        np.testing.assert_array_equal(np.asarray(cmac.q_values(p, w, s, c)), np.asarray(cmac.q_values(q, v, s, c)))
+        y, lr = float(rng.normal(-10, 5)), float(rng.choice([1.0, 0.5]))
+        w, v = cmac.update(p, w, s, a, y, lr, c), cmac.update(q, v, s, a, y, lr, c)
+        np.testing.assert_array_equal(np.asarray(cmac.to_action_last(w)), np.asarray(v))
+
+
+@pytest.mark.parametrize("action_last", [False, True])
+def test_update_with_the_callers_q_equals_update_that_reads_it(action_last):
+    p = cmac.make(jax.random.key(7), RES, T, n_codings=2, action_last=action_last)
+    rng = np.random.default_rng(3)
+    w = jnp.asarray(rng.normal(size=cmac.init_weights(p, 3, 0.0).shape).astype(np.float32))
+    for _ in range(10):
+        s = jnp.asarray(rng.random(4).astype(np.float32))
+        c, a, y = int(rng.integers(2)), int(rng.integers(3)), float(rng.normal(-5, 2))
+        q = cmac.q_values(p, w, s, c)[a]
+        given, read = cmac.update(p, w, s, a, y, 0.7, c, q=q), cmac.update(p, w, s, a, y, 0.7, c)
+        np.testing.assert_allclose(np.asarray(given), np.asarray(read), rtol=0, atol=1e-6)
+        assert not np.array_equal(np.asarray(given), np.asarray(w))
+        w = given

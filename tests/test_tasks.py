@@ -276,7 +276,8 @@ def test_a_running_skill_learns_with_its_own_discount():
         o = int(new.choice)
         assert 0 < o < agent.n_options  # a skill of valley 0 runs (primitives are not offered there)
         ocm = cmac.CMACParams(one.option_offsets, cfg.options.resolutions, cfg.options.n_tilings)
-        q_old, q_new = (np.asarray(cmac.q_values(ocm, w, s, o)) for w in (one.option_w, new.option_w))
+        q_old = np.asarray(cmac.q_values(ocm, one.option_w, s, o))  # the snapshot's layout
+        q_new = np.asarray(cmac.q_values(agent.option_cmac(one), new.option_w, s, o))  # the lane state's
         changed = np.flatnonzero(~np.isclose(q_old, q_new, rtol=0, atol=1e-4))
         assert len(changed) == 1  # only Q(s, a) of the action taken moves
         a = int(changed[0])
@@ -310,9 +311,10 @@ def test_a_running_skill_learns_by_q_lambda_and_each_invocation_starts_a_new_tra
     assert np.all(np.asarray(st.trace.e[5:]) == 0) and np.all(np.asarray(st.trace.coding[:5]) == o)
     # The weights that moved are exactly the tiles of the 5 stored pairs (all values start equal, so every
     # correction is nonzero); a one-step learner would have moved only 10 per step.
-    changed = set(zip(*np.nonzero(~np.isclose(np.asarray(st.option_w), np.asarray(one.option_w))), strict=True))
+    w0 = np.asarray(cmac.to_action_last(one.option_w))  # the lane state's layout: (O, tilings, tiles, actions)
+    changed = set(zip(*np.nonzero(~np.isclose(np.asarray(st.option_w), w0)), strict=True))
     idx, act = np.asarray(st.trace.idx), np.asarray(st.trace.action)
-    stored = {(o, int(act[k]), t, int(idx[k, t])) for k in range(5) for t in range(cfg.options.n_tilings)}
+    stored = {(o, t, int(idx[k, t]), int(act[k])) for k in range(5) for t in range(cfg.options.n_tilings)}
     assert changed == stored
     st = step(st.replace(need_choice=jnp.asarray(True)), one)  # a new invocation
     assert float(st.trace.e[0]) == 1.0 and np.all(np.asarray(st.trace.e[1:]) == 0)

@@ -64,9 +64,10 @@ def reference_run(p, w0, steps, decay, min_value, lr):
     return w
 
 
-def test_update_matches_a_scalar_reference_with_shared_tiles():
+@pytest.mark.parametrize("action_last", [False, True])
+def test_update_matches_a_scalar_reference_with_shared_tiles(action_last):
     # Coarse tiles and small moves, so that consecutive states share tiles and the replacing rule matters.
-    p = cmac.make(jax.random.key(2), RES, T, n_codings=2)
+    p = cmac.make(jax.random.key(2), RES, T, n_codings=2, action_last=action_last)
     rng = np.random.default_rng(0)
     w0 = rng.normal(size=(2, 3, T, p.tiles_per_tiling)).astype(np.float32)
     decay, min_value, lr = 0.8, 0.3, 0.6
@@ -77,13 +78,14 @@ def test_update_matches_a_scalar_reference_with_shared_tiles():
         s = np.clip(s + rng.normal(scale=0.08, size=2), 0.0, 1.0)
         steps.append((s.copy(), int(rng.integers(3)), int(k >= 25), float(rng.normal(scale=3.0))))
     want = reference_run(p, w0, steps, decay, min_value, lr)
-    w = jnp.asarray(w0)
+    w = cmac.to_action_last(w0) if action_last else jnp.asarray(w0)  # the reference indexes the default layout
     tr = traces.empty(length, T)
     for state, action, coding, target in steps:
         st = jnp.asarray(state, jnp.float32)
         tr = traces.visit(tr, p, st, action, coding, decay, min_value)
         w = traces.update(p, w, tr, target - cmac.q_values(p, w, st, coding)[action], lr)
-    np.testing.assert_allclose(np.asarray(w), want, rtol=1e-4, atol=1e-4)
+    want = cmac.to_action_last(want) if action_last else want
+    np.testing.assert_allclose(np.asarray(w), np.asarray(want), rtol=1e-4, atol=1e-4)
 
 
 def test_newest_pair_takes_a_shared_tile_and_clear_empties():

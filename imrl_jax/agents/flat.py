@@ -78,8 +78,8 @@ class FlatConfig:
 class FlatState:
     env_state: EnvState
     s: jax.Array  # (d,) scaled state
-    w_cmac: cmac.CMACParams  # one coding per task
-    w: jax.Array  # (n_tasks, n_actions, tilings, tiles)
+    w_cmac: cmac.CMACParams  # one coding per task, action_last
+    w: jax.Array  # (n_tasks, tilings, tiles, n_actions)
     key: jax.Array
     record: EpisodeRecord
     trace: traces.Trace | None = None  # only with trace_lambda > 0
@@ -98,7 +98,8 @@ class FlatAgent:
     def init(self, key: jax.Array) -> FlatState:
         c = self.config
         k_cmac, k_env, k_run = jax.random.split(key, 3)
-        w_cmac = cmac.make(k_cmac, c.resolutions, c.n_tilings, n_codings=self.env.n_tasks)
+        # Action-last layout: a lookup of Q(s, ·) gathers one row of all actions per tiling (cmac docstring).
+        w_cmac = cmac.make(k_cmac, c.resolutions, c.n_tilings, n_codings=self.env.n_tasks, action_last=True)
         obs, env_state = first_task(self.env, k_env, self.params, allowed_tasks(c))
         trace = None
         if c.trace_lambda > 0:
@@ -132,7 +133,7 @@ class FlatAgent:
         y = qlearning.one_step_target(reward, cmac.q_values(st.w_cmac, st.w, s_next, task), terminated, q.gamma)
         trace = st.trace
         if trace is None:
-            w = cmac.update(st.w_cmac, st.w, st.s, action, y, q.lr, task)
+            w = cmac.update(st.w_cmac, st.w, st.s, action, y, q.lr, task, q=q_s[action])
         else:
             trace = traces.visit(trace, st.w_cmac, st.s, action, task, c.trace_lambda * q.gamma, c.trace_min)
             w = traces.update(st.w_cmac, st.w, trace, y - q_s[action], q.lr)
@@ -168,7 +169,7 @@ def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = T
     carry = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
     carry, steps, timings = run_lanes(agent.run_chunk, carry, None, config.n_episodes, config.chunk_steps,
                                       step_cap(config), progress, "flat", checkpoint,
-                                      run_signature(config, seeds=seeds), checkpoint_every_s)
+                                      run_signature(config, layout="action_last", seeds=seeds), checkpoint_every_s)
     lengths, tasks, solved = records_to_arrays(carry.record)
     return TaskResults(config=config, seeds=seeds, steps_per_episode=lengths, tasks=tasks, solved=solved,
                        total_steps=steps, timings=timings, label="flat")

@@ -511,9 +511,10 @@ class TaskState:
     need_choice: jax.Array  # () bool
     s_start: jax.Array  # (d,) where the running choice was made
     smdp: SMDPReturn  # discounted external return of the running choice
-    option_w: jax.Array  # (O, n_actions, tilings, tiles) skill values (keep learning)
-    top_cmac: cmac.CMACParams  # one coding per task
-    top_w: jax.Array  # (n_tasks, O + n_actions, tilings, tiles)
+    # Both value tables in CMAC's action-last layout (one row of all actions per tile: fewer, larger gathers).
+    option_w: jax.Array  # (O, tilings, tiles, n_actions) skill values (keep learning)
+    top_cmac: cmac.CMACParams  # one coding per task, action_last
+    top_w: jax.Array  # (n_tasks, tilings, tiles, O + n_actions)
     key: jax.Array
     record: EpisodeRecord
     trace: traces.Trace | None = None  # the running skill's eligibility trace, only with options.trace_lambda > 0
@@ -534,16 +535,23 @@ class TaskAgent:
     def init(self, key: jax.Array, skills: Skills) -> TaskState:
         c = self.config
         k_top, k_env, k_run = jax.random.split(key, 3)
-        top_cmac = cmac.make(k_top, c.top_resolutions, c.options.n_tilings, n_codings=self.env.n_tasks)
+        top_cmac = cmac.make(k_top, c.top_resolutions, c.options.n_tilings, n_codings=self.env.n_tasks,
+                             action_last=True)
         obs, env_state = first_task(self.env, k_env, self.params, allowed_tasks(c))
         s = scale(obs, self.bounds)
         return TaskState(
             env_state=env_state, s=s, cluster=options.nearest_cluster(skills.table, s),
             choice=jnp.zeros((), jnp.int32), need_choice=jnp.asarray(True), s_start=s, smdp=qlearning.smdp_start(),
-            option_w=skills.option_w, top_cmac=top_cmac,
+            option_w=cmac.to_action_last(skills.option_w), top_cmac=top_cmac,
             top_w=cmac.init_weights(top_cmac, self.n_choices, c.top_init_value), key=k_run,
             record=record_init(c.n_episodes), trace=self._empty_trace(),
         )
+
+    def option_cmac(self, skills: Skills) -> cmac.CMACParams:
+        """The skills' coding as the lane state holds their values (`TaskState.option_w`, action-last; the
+        snapshot's `Skills.option_w` is in CMAC's default layout)."""
+        oc = self.config.options
+        return cmac.CMACParams(skills.option_offsets, oc.resolutions, oc.n_tilings, action_last=True)
 
     def _empty_trace(self) -> traces.Trace | None:
         oc = self.config.options
@@ -573,7 +581,7 @@ class TaskAgent:
         c = self.config
         q = c.qlearning
         table = skills.table
-        opt_cmac = cmac.CMACParams(skills.option_offsets, c.options.resolutions, c.options.n_tilings)
+        opt_cmac = self.option_cmac(skills)
         if u is None:
             k_next, k_u = jax.random.split(st.key)
             u = jax.random.uniform(k_u, (self.n_uniforms,))
@@ -631,7 +639,7 @@ class TaskAgent:
             y_o = qlearning.one_step_target(r_o, q_next, skill_ended, gamma_o)
             lr_o = jnp.where(is_skill & c.learn_options, q.lr, 0.0)
             if trace is None:
-                option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt)
+                option_w = cmac.update(opt_cmac, st.option_w, st.s, action, y_o, lr_o, opt, q=q_opt[action])
             else:
                 trace = traces.skill_step(trace, opt_cmac, st.s, action, opt, st.need_choice, is_skill,
                                           c.options.trace_lambda * gamma_o, c.options.trace_min)
@@ -692,7 +700,7 @@ def run_tasks_batch(
     skills = stack_skills(parts, config.n_valleys)
     agent = TaskAgent(config, int(skills.option_w.shape[1]))
     carry = jax.vmap(agent.init)(jnp.stack(keys), skills)
-    signature = run_signature(config, labels=labels, sources=[
+    signature = run_signature(config, layout="action_last", labels=labels, sources=[
         [src if isinstance(src, str | Path) else "dict", se, ix] for src, se, ix in sources])
     carry, steps, timings = run_lanes(agent.run_chunk, carry, skills, config.n_episodes, config.chunk_steps,
                                       step_cap(config), progress, "tasks " + "+".join(labels), checkpoint, signature,

@@ -6,7 +6,12 @@ per option slot, each with its own offsets) lives in one array so the agent inde
 
 Layout (dense tables, no hashing):
     params.offsets  (n_codings, n_tilings, d) float32
-    weights         (n_codings, n_actions, n_tilings, tiles_per_tiling) float32
+    weights         (n_codings, n_actions, n_tilings, tiles_per_tiling) float32             (default)
+                    (n_codings, n_tilings, tiles_per_tiling, n_actions) float32             (action_last=True)
+The default is the layout of the development snapshots. `action_last` keeps a tile's values of all actions side by
+side, so reading Q(s, ·) gathers n_tilings rows instead of n_tilings × n_actions scalars: the task-phase agents use
+it, where the lookups are most of a step (docs/tasks.md, session 10: 8.4 → 3.8 µs for a lookup and an update of
+10 lanes). Every function here takes either layout; `to_action_last` converts.
 With an offset in [0, 1/n) the shifted coordinate (s + o)·n lies in [0, n + 1), so each dimension needs n + 1
 tiles: (7, 7, 5, 5) gives 8·8·6·6 = 2 304 tiles per tiling, 2 304 × 10 × 4 actions × 4 B = 360 KiB per coding.
 Dense tables have no collisions and need no hash; they fit the memory budget (docs/learn.md).
@@ -32,6 +37,7 @@ class CMACParams:
     offsets: jax.Array  # (n_codings, n_tilings, d) float32, in [0, 1/n_d) per dimension
     resolutions: tuple[int, ...] = struct.field(pytree_node=False)  # tiles per unit interval, per dimension
     n_tilings: int = struct.field(pytree_node=False)
+    action_last: bool = struct.field(pytree_node=False, default=False)  # weights layout (module docstring)
 
     @property
     def n_codings(self) -> int:
@@ -56,8 +62,10 @@ class CMACParams:
         return tuple(math.prod(t[i + 1 :]) for i in range(len(t)))
 
 
-def make(key: jax.Array, resolutions: Sequence[int], n_tilings: int, n_codings: int = 1) -> CMACParams:
-    """Draw the offsets of `n_codings` codings: for tiling t of coding c, offset[c, t, i] ~ U[0, 1/n_i)."""
+def make(key: jax.Array, resolutions: Sequence[int], n_tilings: int, n_codings: int = 1,
+         action_last: bool = False) -> CMACParams:
+    """Draw the offsets of `n_codings` codings: for tiling t of coding c, offset[c, t, i] ~ U[0, 1/n_i).
+    `action_last` picks the weights layout (module docstring); it does not change the offsets drawn."""
     res = tuple(int(n) for n in resolutions)
     if len(res) == 0 or any(n < 1 for n in res) or any(n != r for n, r in zip(res, resolutions, strict=True)):
         raise ValueError(f"resolutions must be a non-empty sequence of positive integers, got {resolutions!r}")
@@ -68,15 +76,29 @@ def make(key: jax.Array, resolutions: Sequence[int], n_tilings: int, n_codings: 
     width = 1.0 / jnp.asarray(res, jnp.float32)
     u = jax.random.uniform(key, (int(n_codings), int(n_tilings), len(res)), jnp.float32)
     # u < 1 strictly, so offsets stay strictly below one tile width.
-    return CMACParams(offsets=u * width, resolutions=res, n_tilings=int(n_tilings))
+    return CMACParams(offsets=u * width, resolutions=res, n_tilings=int(n_tilings), action_last=bool(action_last))
+
+
+def weight_index(params: CMACParams, coding, action, tiling, tile) -> tuple:
+    """The index of weight (coding, action, tiling, tile) in `params`' layout; numpy broadcasting rules apply, and
+    `action=slice(None)` puts the actions on the last axis of the result in both layouts."""
+    return (coding, tiling, tile, action) if params.action_last else (coding, action, tiling, tile)
+
+
+def to_action_last(weights: jax.Array) -> jax.Array:
+    """Default-layout weights (..., n_codings, n_actions, n_tilings, tiles) in the action-last layout
+    (..., n_codings, n_tilings, tiles, n_actions); the same values."""
+    return jnp.moveaxis(jnp.asarray(weights), -3, -1)
 
 
 def init_weights(params: CMACParams, n_actions: int, init_value: float) -> jax.Array:
-    """Weights (n_codings, n_actions, n_tilings, tiles_per_tiling), each init_value / n_tilings so Q starts at
-    init_value everywhere."""
+    """Weights (n_codings, n_actions, n_tilings, tiles_per_tiling), or (n_codings, n_tilings, tiles_per_tiling,
+    n_actions) with `params.action_last`, each init_value / n_tilings so Q starts at init_value everywhere."""
     if int(n_actions) != n_actions or n_actions < 1:
         raise ValueError(f"n_actions must be a positive integer, got {n_actions!r}")
     shape = (params.n_codings, int(n_actions), params.n_tilings, params.tiles_per_tiling)
+    if params.action_last:
+        shape = (params.n_codings, params.n_tilings, params.tiles_per_tiling, int(n_actions))
     return jnp.full(shape, init_value / params.n_tilings, jnp.float32)
 
 
@@ -96,7 +118,7 @@ def q_values(params: CMACParams, weights: jax.Array, state: jax.Array, coding: j
     """Q(state, ·) of `coding`: (n_actions,)."""
     idx = tile_indices(params, state, coding)
     # One gather of n_tilings x n_actions weights (indexing weights[coding] first would copy the whole coding).
-    active = weights[coding, :, jnp.arange(params.n_tilings), idx]  # (n_tilings, n_actions)
+    active = weights[weight_index(params, coding, slice(None), jnp.arange(params.n_tilings), idx)]  # (tilings, A)
     return active.sum(axis=0)
 
 
@@ -108,24 +130,30 @@ def update(
     target: jax.Array | float,
     lr: jax.Array | float,
     coding: jax.Array | int = 0,
+    q: jax.Array | None = None,
 ) -> jax.Array:
     """Move Q(state, action) of `coding` toward `target`: every active weight += lr·(target − Q)/n_tilings.
 
     With lr = 1, Q(state, action) equals `target` afterwards (up to float rounding). Returns the new weights.
+    q: Q(state, action) as `q_values(params, weights, state, coding)[action]` gave it, when the caller has it
+    (saves a gather in a hot loop; it must be of these weights).
     """
     idx = tile_indices(params, state, coding)
     tilings = jnp.arange(params.n_tilings)
-    q = weights[coding, action, tilings, idx].sum()
+    at = weight_index(params, coding, action, tilings, idx)
+    if q is None:
+        q = weights[at].sum()
     delta = jnp.asarray(lr, jnp.float32) * (jnp.asarray(target, jnp.float32) - q) / params.n_tilings
     # Each tiling has exactly one active tile, so the scattered indices never collide.
-    return weights.at[coding, action, tilings, idx].add(delta)
+    return weights.at[at].add(delta)
 
 
 def q_values_all(params: CMACParams, weights: jax.Array, state: jax.Array) -> jax.Array:
     """Q(state, ·) of every coding at once: (n_codings, n_actions)."""
     codings = jnp.arange(params.n_codings)
     idx = tile_indices(params, state, codings)  # (n_codings, n_tilings): tile_indices broadcasts over codings
-    active = weights[codings[:, None], :, jnp.arange(params.n_tilings)[None, :], idx]  # (n_codings, n_tilings, A)
+    tilings = jnp.arange(params.n_tilings)[None, :]
+    active = weights[weight_index(params, codings[:, None], slice(None), tilings, idx)]  # (n_codings, n_tilings, A)
     return active.sum(axis=1)
 
 
@@ -142,10 +170,11 @@ def update_all(
     codings = jnp.arange(params.n_codings)[:, None]
     tilings = jnp.arange(params.n_tilings)[None, :]
     idx = tile_indices(params, state, codings[:, 0])  # (n_codings, n_tilings)
-    q = weights[codings, action, tilings, idx].sum(axis=1)  # (n_codings,)
+    at = weight_index(params, codings, action, tilings, idx)
+    q = weights[at].sum(axis=1)  # (n_codings,)
     delta = jnp.asarray(lrs, jnp.float32) * (jnp.asarray(targets, jnp.float32) - q) / params.n_tilings
     delta = jnp.where(jnp.asarray(lrs) != 0, delta, 0.0)  # no NaN/inf leaks into codings that do not learn
-    return weights.at[codings, action, tilings, idx].add(delta[:, None])
+    return weights.at[at].add(delta[:, None])
 
 
 def nbytes_per_coding(params: CMACParams, n_actions: int, itemsize: int = 4) -> int:

@@ -102,4 +102,5 @@ def update(params: cmac.CMACParams, weights: jax.Array, trace: Trace, delta: jax
     step = jnp.asarray(lr, jnp.float32) * jnp.asarray(delta, jnp.float32) / params.n_tilings
     tilings = jnp.arange(params.n_tilings)[None, :]
     # Duplicate (coding, action, tiling, tile) entries carry 0 after `feature_eligibility`, so the adds never double.
-    return weights.at[trace.coding[:, None], trace.action[:, None], tilings, trace.idx].add(step * e)
+    at = cmac.weight_index(params, trace.coding[:, None], trace.action[:, None], tilings, trace.idx)
+    return weights.at[at].add(step * e)
