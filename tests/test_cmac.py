@@ -145,9 +145,9 @@ def test_the_action_last_layout_holds_the_same_values_and_learns_the_same():
     """to_action_last moves the action axis last; lookups and updates in either layout agree bit for bit, and the
     weight (c, a, t, tile) of one layout sits at [c, t, tile, a] of the other."""
     p = cmac.make(jax.random.key(6), RES, T, n_codings=3)
-    q = cmac.make(jax.random.key(6), RES, T, n_codings=3, action_last=True)
-    np.testing.assert_array_equal(np.asarray(p.offsets), np.asarray(q.offsets))  # the layout does not touch offsets
-    assert cmac.init_weights(q, 5, 0.0).shape == (3, T, p.tiles_per_tiling, 5)
+    p_last = cmac.make(jax.random.key(6), RES, T, n_codings=3, action_last=True)
+    np.testing.assert_array_equal(np.asarray(p.offsets), np.asarray(p_last.offsets))  # same offsets
+    assert cmac.init_weights(p_last, 5, 0.0).shape == (3, T, p.tiles_per_tiling, 5)
     rng = np.random.default_rng(2)
     w = jnp.asarray(rng.normal(size=(3, 5, T, p.tiles_per_tiling)).astype(np.float32))
     v = cmac.to_action_last(w)
@@ -155,9 +155,9 @@ def test_the_action_last_layout_holds_the_same_values_and_learns_the_same():
     for _ in range(20):
         s = jnp.asarray(rng.random(4).astype(np.float32))
         c, a = int(rng.integers(3)), int(rng.integers(5))
-        np.testing.assert_array_equal(np.asarray(cmac.q_values(p, w, s, c)), np.asarray(cmac.q_values(q, v, s, c)))
+        np.testing.assert_array_equal(np.asarray(cmac.q_values(p, w, s, c)), np.asarray(cmac.q_values(p_last, v, s, c)))
         y, lr = float(rng.normal(-10, 5)), float(rng.choice([1.0, 0.5]))
-        w, v = cmac.update(p, w, s, a, y, lr, c), cmac.update(q, v, s, a, y, lr, c)
+        w, v = cmac.update(p, w, s, a, y, lr, c), cmac.update(p_last, v, s, a, y, lr, c)
         np.testing.assert_array_equal(np.asarray(cmac.to_action_last(w)), np.asarray(v))
 
 
