@@ -367,6 +367,35 @@ def test_vmap_gives_the_numbers_of_a_single_lane(two_lanes):
     np.testing.assert_array_equal(both.tasks[1], alone.tasks[0])
 
 
+@pytest.mark.parametrize("over", [[], ["timeout_reset=true", "options.trace_lambda=0.9"]])
+def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over):
+    # The chunk skips the top level and the protocol on steps where no lane of the batch needs them; stepping each
+    # lane alone with `agent_step` (which never skips) from the chunk's own variates must give the same state, bit
+    # for bit. Episodes of 60 steps (a skill needs longer to leave its valley from rest, so they end by timeouts)
+    # make the protocol run several times within the 400 steps.
+    cfg = with_overrides(T.TaskConfig(n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400), over)
+    skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(3), i, cfg) for i in range(3)])
+    agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]))
+    st0 = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(3)]), skills)
+    # Lanes whose episodes end on different steps, so that on some steps one lane needs the top level and another not.
+    st0 = st0.replace(env_state=st0.env_state.replace(time=jnp.asarray([0, 17, 41], jnp.int32)))
+    batch = agent.run_chunk(st0, skills)
+    step = jax.jit(agent.agent_step)
+    for lane in range(3):
+        st, one = jax.tree.map(lambda x, i=lane: x[i], (st0, skills))
+        key, k_chunk = jax.random.split(st.key)
+        us = jax.random.uniform(k_chunk, (cfg.chunk_steps, agent.n_uniforms))
+        st = st.replace(key=key)
+        for u in us:
+            st = step(st, one, u)
+        for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(jax.tree.map(lambda x, i=lane: x[i], batch)),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert int(st.record.count) >= 3  # the protocol ran
+    changed = np.asarray(batch.top_w) != np.asarray(st0.top_w)
+    assert changed.any()  # the top level learned
+
+
 @pytest.mark.parametrize("agent", ["skills", "flat"])
 def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path, monkeypatch, agent):
     from imrl_jax.agents import flat as F

@@ -530,7 +530,7 @@ class TaskAgent:
         self.bounds = self.env.bounds
         self.n_options = int(n_options)
         self.n_choices = self.n_options + self.env.n_actions
-        self._chunk = jax.jit(jax.vmap(self._scan_chunk, in_axes=(0, 0)))
+        self._chunk = jax.jit(self._scan_chunk)
 
     def init(self, key: jax.Array, skills: Skills) -> TaskState:
         c = self.config
@@ -578,40 +578,73 @@ class TaskAgent:
     def agent_step(self, st: TaskState, skills: Skills, u: jax.Array | None = None) -> TaskState:
         """One step of one lane. u: the step's (n_uniforms,) uniform variates; None draws them from st.key (and
         advances it), as a caller stepping by hand would; the chunks draw a whole chunk's variates at once."""
+        if u is None:
+            k_next, k_u = jax.random.split(st.key)
+            u = jax.random.uniform(k_u, (self.n_uniforms,))
+            st = st.replace(key=k_next)
+        u_choice, u_act = self._split_u(u)
+        st = self._choose(st, skills, u_choice)
+        st, ended, s_next, terminated, cluster_next, task = self._act(st, skills, u_act)
+        return st.replace(top_w=self._top_update(st, skills, ended, s_next, terminated, cluster_next, task))
+
+    def _split_u(self, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+        n_c = self.n_choices + 1
+        return u[..., :n_c], u[..., n_c:]
+
+    def _choose(self, st: TaskState, skills: Skills, u_choice: jax.Array) -> TaskState:
+        """1. Where the last choice ended, choose anew (skill or primitive) by the task's top-level values."""
+        avail = self.choices_available(skills.table, st.cluster, skills.cut_off)
+        q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, st.env_state.task)
+        chosen = qlearning.epsilon_greedy_u(u_choice, q_top, self.config.qlearning.epsilon, avail)
+        return st.replace(
+            choice=jnp.where(st.need_choice, chosen, st.choice),
+            s_start=jnp.where(st.need_choice, st.s, st.s_start),
+            smdp=jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), qlearning.smdp_start(), st.smdp),
+        )
+
+    def _move(self, st: TaskState, skills: Skills, u_act: jax.Array):
+        """2.–3. The choice acts and the domain steps: (action, Q of the running skill at s, stepped env state,
+        reward, terminated, truncated)."""
+        q = self.config.qlearning
+        choice = st.choice
+        is_skill = choice < self.n_options
+        opt = jnp.where(is_skill, choice, options.EXPLORATION)
+        q_opt = cmac.q_values(self.option_cmac(skills), st.option_w, st.s, opt)
+        u_eps = u_act[: self.env.n_actions + 1]
+        action = jnp.where(is_skill, qlearning.epsilon_greedy_u(u_eps, q_opt, q.epsilon), choice - self.n_options)
+        obs, env_state, reward, terminated, truncated, _ = self.env.step(st.key, st.env_state, action, self.params)
+        return action, q_opt, env_state, reward, terminated, truncated
+
+    def _protocol(self, st: TaskState, env_state: EnvState, terminated, truncated, u_act: jax.Array):
+        """6. The task protocol after the step: (env state, record)."""
+        c = self.config
+        env_state, record, _ = continue_protocol(self.env, None, env_state, terminated, truncated, st.record,
+                                                 allowed_tasks(c), u_act[self.env.n_actions + 1 :], c.timeout_reset,
+                                                 self.params)
+        return env_state, record
+
+    def _act(self, st: TaskState, skills: Skills, u_act: jax.Array):
+        """2.–4. and 6. for one lane: `_move`, `_protocol`, `_learn`."""
+        action, q_opt, stepped, reward, terminated, truncated = self._move(st, skills, u_act)
+        env_state, record = self._protocol(st, stepped, terminated, truncated, u_act)
+        return self._learn(st, skills, action, q_opt, stepped, env_state, record, reward, terminated, truncated)
+
+    def _learn(self, st: TaskState, skills: Skills, action, q_opt, stepped: EnvState, env_state: EnvState,
+               record: EpisodeRecord, reward, terminated, truncated):
+        """4. The running skill learns; the lane state moves on. `stepped` is the domain's state after the step,
+        `env_state` the same after the protocol. Returns the lane state (top-level values untouched,
+        `need_choice` = the choice ended) and what the top level's update needs: (state, ended, s', terminated,
+        c(s'), the task this step ran under: the protocol may have drawn the next)."""
         c = self.config
         q = c.qlearning
         table = skills.table
         opt_cmac = self.option_cmac(skills)
-        if u is None:
-            k_next, k_u = jax.random.split(st.key)
-            u = jax.random.uniform(k_u, (self.n_uniforms,))
-        else:
-            k_next = st.key
-        task = st.env_state.task
-        n_c, n_a = self.n_choices + 1, self.env.n_actions + 1
-        u_choice, u_eps, u_protocol = u[:n_c], u[n_c : n_c + n_a], u[n_c + n_a :]
-
-        # 1. Choose where the last choice ended.
-        avail = self.choices_available(table, st.cluster, skills.cut_off)
-        q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, task)
-        chosen = qlearning.epsilon_greedy_u(u_choice, q_top, q.epsilon, avail)
-        choice = jnp.where(st.need_choice, chosen, st.choice)
-        s_start = jnp.where(st.need_choice, st.s, st.s_start)
-        smdp = jax.tree.map(lambda a, b: jnp.where(st.need_choice, a, b), qlearning.smdp_start(), st.smdp)
-
-        # 2. The choice acts.
+        choice, task = st.choice, st.env_state.task
         is_skill = choice < self.n_options
         opt = jnp.where(is_skill, choice, options.EXPLORATION)
-        q_opt = cmac.q_values(opt_cmac, st.option_w, st.s, opt)
-        action = jnp.where(is_skill, qlearning.epsilon_greedy_u(u_eps, q_opt, q.epsilon), choice - self.n_options)
-
-        # 3. The domain steps.
-        obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
-        s_next = scale(obs, self.bounds)
-        # The protocol (6) runs before the search: after a timeout with `timeout_reset` the car is elsewhere, and one
+        s_next = scale(self.env.get_obs(stepped), self.bounds)
+        # The search runs after the protocol: after a timeout with `timeout_reset` the car is elsewhere, and one
         # search per step (a sixth of the step) serves the state the next step starts from.
-        env_state, record, _ = continue_protocol(self.env, None, env_state, terminated, truncated, st.record,
-                                                 allowed_tasks(c), u_protocol, c.timeout_reset, self.params)
         if c.timeout_reset:
             reset = truncated & ~terminated
             s_after = jnp.where(reset, scale(self.env.get_obs(env_state), self.bounds), s_next)
@@ -645,24 +678,47 @@ class TaskAgent:
                                           c.options.trace_lambda * gamma_o, c.options.trace_min)
                 option_w = traces.update(opt_cmac, st.option_w, trace, y_o - q_opt[action], lr_o)
 
-        # 5. Top level: SMDP Q-learning on the external reward of this task.
-        smdp = qlearning.smdp_accumulate(smdp, reward, q.gamma)
         ended = jnp.where(is_skill, skill_ended, True) | terminated | truncated
-        avail_next = self.choices_available(table, cluster_next, skills.cut_off)
-        q_top_next = cmac.q_values(st.top_cmac, st.top_w, s_next, task)
-        y_top = qlearning.smdp_target(smdp, q_top_next, terminated, avail_next)
-        top_w = cmac.update(st.top_cmac, st.top_w, s_start, choice, y_top, jnp.where(ended, q.lr, 0.0), task)
+        smdp = qlearning.smdp_accumulate(st.smdp, reward, q.gamma)
+        st = st.replace(env_state=env_state, s=s_after, cluster=cluster_after,
+                        need_choice=ended, smdp=smdp, option_w=option_w, record=record, trace=trace)
+        return st, ended, s_next, terminated, cluster_next, task
 
-        return st.replace(
-            env_state=env_state, s=s_after, cluster=cluster_after, choice=choice, need_choice=ended, s_start=s_start,
-            smdp=smdp, option_w=option_w, top_w=top_w, key=k_next, record=record, trace=trace,
-        )
+    def _top_update(self, st: TaskState, skills: Skills, ended, s_next, terminated, cluster_next, task) -> jax.Array:
+        """5. Top level: SMDP Q-learning on the external reward of `task` (the one the choice ran under), applied
+        where the choice ended; returns the new top-level values."""
+        q = self.config.qlearning
+        avail_next = self.choices_available(skills.table, cluster_next, skills.cut_off)
+        q_top_next = cmac.q_values(st.top_cmac, st.top_w, s_next, task)
+        y_top = qlearning.smdp_target(st.smdp, q_top_next, terminated, avail_next)
+        return cmac.update(st.top_cmac, st.top_w, st.s_start, st.choice, y_top, jnp.where(ended, q.lr, 0.0), task)
 
     def _scan_chunk(self, st: TaskState, skills: Skills) -> TaskState:
-        # One threefry call for the whole chunk's variates: per step, the calls were a fifth of the step (measured).
-        key, k_chunk = jax.random.split(st.key)
-        us = jax.random.uniform(k_chunk, (self.config.chunk_steps, self.n_uniforms))
-        st, _ = jax.lax.scan(lambda carry, u: (self.agent_step(carry, skills, u), None), st.replace(key=key), us)
+        """A chunk of steps of a batch of lanes (leading axis). The scan runs over the batch, not one lane: the
+        top level's work (a choice, an update) and the protocol are skipped on a step where no lane of the batch
+        needs them, which with skills running for tens of steps and episodes for thousands is most steps (the
+        result is the same as stepping every lane, bit for bit: tested)."""
+        # One threefry call per lane for the whole chunk's variates: per step, the calls were a fifth of the step.
+        keys = jax.vmap(jax.random.split)(st.key)
+        us = jax.vmap(lambda k: jax.random.uniform(k, (self.config.chunk_steps, self.n_uniforms)))(keys[:, 1])
+        choose, move, learn = jax.vmap(self._choose), jax.vmap(self._move), jax.vmap(self._learn)
+        protocol, top = jax.vmap(self._protocol), jax.vmap(self._top_update)
+
+        def body(st, u):
+            u_choice, u_act = self._split_u(u)
+            st = jax.lax.cond(jnp.any(st.need_choice), lambda s: choose(s, skills, u_choice), lambda s: s, st)
+            action, q_opt, stepped, reward, terminated, truncated = move(st, skills, u_act)
+            env_state, record = jax.lax.cond(jnp.any(terminated | truncated),
+                                             lambda: protocol(st, stepped, terminated, truncated, u_act),
+                                             lambda: (stepped, st.record))
+            st, ended, s_next, terminated, cluster_next, task = learn(st, skills, action, q_opt, stepped, env_state,
+                                                                      record, reward, terminated, truncated)
+            top_w = jax.lax.cond(jnp.any(ended),
+                                 lambda s: top(s, skills, ended, s_next, terminated, cluster_next, task),
+                                 lambda s: s.top_w, st)
+            return st.replace(top_w=top_w), None
+
+        st, _ = jax.lax.scan(body, st.replace(key=keys[:, 0]), jnp.swapaxes(us, 0, 1))
         return st
 
     def run_chunk(self, st: TaskState, skills: Skills) -> TaskState:
