@@ -128,3 +128,26 @@ def test_bad_input_is_named():
         FlatConfig(trace_lambda=0.9, trace_min=0.0)
     with pytest.raises(ValueError, match="distinct"):
         run_flat(FlatConfig(n_episodes=1), seeds=[1, 1], progress=False)
+
+
+@pytest.mark.parametrize("over", [{}, {"timeout_reset": True, "trace_lambda": 0.9}])
+def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over):
+    # The chunk runs the protocol only on steps where some lane's episode ended; stepping each lane alone with
+    # `agent_step` (which always runs it) from the chunk's own variates must give the same state, bit for bit.
+    cfg = FlatConfig(n_episodes=50, chunk_steps=300, env=EnvParams(max_steps_in_episode=60), **over)
+    agent = FlatAgent(cfg)
+    st0 = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(3)]))
+    # Episodes that end on different steps in different lanes.
+    st0 = st0.replace(env_state=st0.env_state.replace(time=jnp.asarray([0, 17, 41], jnp.int32)))
+    batch = agent.run_chunk(st0)
+    step = jax.jit(agent.agent_step)
+    for lane in range(3):
+        st = jax.tree.map(lambda x, i=lane: x[i], st0)
+        key, k_chunk = jax.random.split(st.key)
+        st = st.replace(key=key)
+        for u in jax.random.uniform(k_chunk, (cfg.chunk_steps, agent.n_uniforms)):
+            st = step(st, u)
+        for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(jax.tree.map(lambda x, i=lane: x[i], batch)),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert int(st.record.count) >= 4  # the protocol ran

@@ -367,15 +367,18 @@ def test_vmap_gives_the_numbers_of_a_single_lane(two_lanes):
     np.testing.assert_array_equal(both.tasks[1], alone.tasks[0])
 
 
-@pytest.mark.parametrize("over", [[], ["timeout_reset=true", "options.trace_lambda=0.9"]])
-def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over):
+@pytest.mark.parametrize("over, pairs", [([], ADJACENT), (["timeout_reset=true", "options.trace_lambda=0.9"], ADJACENT),
+                                         ([], [])])
+def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs):
     # The chunk skips the top level and the protocol on steps where no lane of the batch needs them; stepping each
     # lane alone with `agent_step` (which never skips) from the chunk's own variates must give the same state, bit
     # for bit. Episodes of 60 steps (a skill needs longer to leave its valley from rest, so they end by timeouts)
     # make the protocol run several times within the 400 steps.
     cfg = with_overrides(T.TaskConfig(n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400), over)
-    skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(3), i, cfg) for i in range(3)])
+    # Without skills (pairs = []) every choice is a primitive: the top level works on every step of every lane.
+    skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(3, skills=pairs), i, cfg) for i in range(3)])
     agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]))
+    assert (agent.n_options > 1) == bool(pairs)
     st0 = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(3)]), skills)
     # Lanes whose episodes end on different steps, so that on some steps one lane needs the top level and another not.
     st0 = st0.replace(env_state=st0.env_state.replace(time=jnp.asarray([0, 17, 41], jnp.int32)))

@@ -93,7 +93,7 @@ class FlatAgent:
         self.env = MultiValley(config.n_valleys)
         self.params = config.env
         self.bounds = self.env.bounds
-        self._chunk = jax.jit(jax.vmap(self._scan_chunk, in_axes=(0, None)))
+        self._chunk = jax.jit(self._scan_chunk)
 
     def init(self, key: jax.Array) -> FlatState:
         c = self.config
@@ -117,18 +117,22 @@ class FlatAgent:
 
     def agent_step(self, st: FlatState, u: jax.Array | None = None) -> FlatState:
         """One step of one lane. u: the step's (n_uniforms,) variates; None draws them from st.key (advancing it)."""
-        c = self.config
-        q = c.qlearning
         if u is None:
             k_next, k_u = jax.random.split(st.key)
             u = jax.random.uniform(k_u, (self.n_uniforms,))
-        else:
-            k_next = st.key
+            st = st.replace(key=k_next)
+        return self._end(*self._learn(st, u), u)
+
+    def _learn(self, st: FlatState, u: jax.Array):
+        """ε-greedy action, the domain's step, the Q-learning update: (state with the new values and trace,
+        stepped env state, s', terminated, truncated)."""
+        c = self.config
+        q = c.qlearning
         n_a = self.env.n_actions + 1
         task = st.env_state.task
         q_s = cmac.q_values(st.w_cmac, st.w, st.s, task)
         action = qlearning.epsilon_greedy_u(u[:n_a], q_s, q.epsilon)
-        obs, env_state, reward, terminated, truncated, _ = self.env.step(k_next, st.env_state, action, self.params)
+        obs, env_state, reward, terminated, truncated, _ = self.env.step(st.key, st.env_state, action, self.params)
         s_next = scale(obs, self.bounds)
         y = qlearning.one_step_target(reward, cmac.q_values(st.w_cmac, st.w, s_next, task), terminated, q.gamma)
         trace = st.trace
@@ -137,19 +141,37 @@ class FlatAgent:
         else:
             trace = traces.visit(trace, st.w_cmac, st.s, action, task, c.trace_lambda * q.gamma, c.trace_min)
             w = traces.update(st.w_cmac, st.w, trace, y - q_s[action], q.lr)
+        return st.replace(w=w, trace=trace), env_state, s_next, terminated, truncated
+
+    def _end(self, st: FlatState, env_state, s_next, terminated, truncated, u: jax.Array) -> FlatState:
+        """The task protocol after the step (a no-op unless the episode ended) and the next state."""
+        c = self.config
         env_state, record, ended = continue_protocol(self.env, None, env_state, terminated, truncated, st.record,
-                                                     allowed_tasks(c), u[n_a:], c.timeout_reset, self.params)
+                                                     allowed_tasks(c), u[self.env.n_actions + 1 :],
+                                                     c.timeout_reset, self.params)
         if c.timeout_reset:
             s_next = jnp.where(truncated & ~terminated, scale(self.env.get_obs(env_state), self.bounds), s_next)
+        trace = st.trace
         if trace is not None:
             # MMLF clears the traces when an episode starts; here the next task also has another coding.
             trace = jax.tree.map(lambda a, b: jnp.where(ended, a, b), traces.clear(trace), trace)
-        return st.replace(env_state=env_state, s=s_next, w=w, key=k_next, record=record, trace=trace)
+        return st.replace(env_state=env_state, s=s_next, record=record, trace=trace)
 
     def _scan_chunk(self, st: FlatState, _unused) -> FlatState:
-        key, k_chunk = jax.random.split(st.key)  # one threefry call for the chunk's variates (tasks.TaskAgent)
-        us = jax.random.uniform(k_chunk, (self.config.chunk_steps, self.n_uniforms))
-        st, _ = jax.lax.scan(lambda carry, u: (self.agent_step(carry, u), None), st.replace(key=key), us)
+        """A chunk of steps of a batch of lanes (leading axis); the protocol runs only on steps where some lane's
+        episode ended (the same numbers as stepping each lane, bit for bit: tested)."""
+        keys = jax.vmap(jax.random.split)(st.key)  # one threefry call per lane for the chunk (tasks.TaskAgent)
+        us = jax.vmap(lambda k: jax.random.uniform(k, (self.config.chunk_steps, self.n_uniforms)))(keys[:, 1])
+        learn, end = jax.vmap(self._learn), jax.vmap(self._end)
+
+        def body(st, u):
+            st, env_state, s_next, terminated, truncated = learn(st, u)
+            st = jax.lax.cond(jnp.any(terminated | truncated),
+                              lambda: end(st, env_state, s_next, terminated, truncated, u),
+                              lambda: st.replace(env_state=env_state, s=s_next))
+            return st, None
+
+        st, _ = jax.lax.scan(body, st.replace(key=keys[:, 0]), jnp.swapaxes(us, 0, 1))
         return st
 
     def run_chunk(self, st: FlatState, consts=None) -> FlatState:

@@ -121,6 +121,14 @@ class MultiValley:
         d = jnp.abs(jnp.asarray(position) - self.valley_centre(valley))
         return jnp.all(d <= half, axis=-1)
 
+    def axis_energy(self, position, velocity, params: EnvParams | None = None):
+        """Energy per axis above a valley floor, (..., 2): ½ v² + (g/3)(sin 3p + 1), g the gravity constant (the
+        force −g cos 3p is the slope of (g/3) sin 3p). 0 at rest at a valley centre, 2g/3 at rest on a ridge;
+        a car stops (‖v‖ ≤ goal_speed) in a floor only with both axes low. Numpy in, numpy out."""
+        xp = np if isinstance(position, np.ndarray) else jnp
+        g = (params or self.default_params).gravity
+        return 0.5 * xp.asarray(velocity) ** 2 + g / 3.0 * (xp.sin(3.0 * xp.asarray(position)) + 1.0)
+
     def check_task(self, task) -> None:
         """Host-side check of a concrete task index (tracers pass unchecked)."""
         if isinstance(task, bool) or (isinstance(task, int | np.integer) and not -1 <= task < self.n_tasks):
