@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from imrl_jax.agents.flat import FlatAgent, FlatConfig, run_flat
+from imrl_jax.agents.tasks import chunk_variates
 from imrl_jax.envs.multivalley import EnvParams
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac
@@ -143,9 +144,9 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over):
     step = jax.jit(agent.agent_step)
     for lane in range(3):
         st = jax.tree.map(lambda x, i=lane: x[i], st0)
-        key, k_chunk = jax.random.split(st.key)
+        key, us = chunk_variates(st.key, cfg.chunk_steps, agent.n_uniforms)
         st = st.replace(key=key)
-        for u in jax.random.uniform(k_chunk, (cfg.chunk_steps, agent.n_uniforms)):
+        for u in us:
             st = step(st, u)
         for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(jax.tree.map(lambda x, i=lane: x[i], batch)),
                         strict=True):

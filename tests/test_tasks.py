@@ -386,8 +386,7 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs):
     step = jax.jit(agent.agent_step)
     for lane in range(3):
         st, one = jax.tree.map(lambda x, i=lane: x[i], (st0, skills))
-        key, k_chunk = jax.random.split(st.key)
-        us = jax.random.uniform(k_chunk, (cfg.chunk_steps, agent.n_uniforms))
+        key, us = T.chunk_variates(st.key, cfg.chunk_steps, agent.n_uniforms)
         st = st.replace(key=key)
         for u in us:
             st = step(st, one, u)
@@ -397,6 +396,34 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs):
         assert int(st.record.count) >= 3  # the protocol ran
     changed = np.asarray(batch.top_w) != np.asarray(st0.top_w)
     assert changed.any()  # the top level learned
+
+
+@pytest.mark.parametrize("agent", ["skills", "flat"])
+def test_the_numbers_do_not_depend_on_chunk_steps_nor_on_donating_the_state(agent):
+    # Two chunks of 1 000 steps and one of 2 000 draw the same variates (blocks of 1 000 steps), and a chunk that
+    # consumes its input gives what one that copies it gives.
+    from imrl_jax.agents import flat as F
+
+    def make(chunk_steps):
+        env = EnvParams(max_steps_in_episode=300)
+        if agent == "flat":
+            a = F.FlatAgent(F.FlatConfig(n_episodes=50, chunk_steps=chunk_steps, env=env))
+            return a, jax.vmap(a.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(2)])), None
+        cfg = T.TaskConfig(n_episodes=50, chunk_steps=chunk_steps, env=env)
+        skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(2), i, cfg) for i in range(2)])
+        a = T.TaskAgent(cfg, int(skills.option_w.shape[1]))
+        return a, jax.vmap(a.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(2)]), skills), skills
+
+    assert T.variate_block(1000) == T.variate_block(2000) == 1000 and T.variate_block(150) == 50
+    short, st, consts = make(1000)
+    long, st_long, _ = make(2000)
+    two = short.run_chunk(short.run_chunk(st, consts), consts)
+    given = jax.tree.map(jnp.copy, st_long)
+    one = long.run_chunk(given, consts, donate=True)
+    for a, b in zip(jax.tree.leaves(two), jax.tree.leaves(one), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(one.record.count.sum()) >= 2  # episodes ended in between
+    assert given.key.is_deleted() and not st.key.is_deleted()  # donating consumed the input, the plain call not
 
 
 @pytest.mark.parametrize("agent", ["skills", "flat"])
@@ -416,11 +443,11 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path, monkeypatch,
     cls = F.FlatAgent if agent == "flat" else T.TaskAgent
     real, calls = cls.run_chunk, []
 
-    def dying(self, st, consts):  # the 3rd chunk never returns, as if the process were killed
+    def dying(self, st, consts, **kw):  # the 3rd chunk never returns, as if the process were killed
         calls.append(1)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(self, st, consts)
+        return real(self, st, consts, **kw)
 
     monkeypatch.setattr(cls, "run_chunk", dying)
     with pytest.raises(KeyboardInterrupt):
@@ -428,9 +455,9 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path, monkeypatch,
     assert ckpt.exists()
     after = []
 
-    def counting(self, st, consts):
+    def counting(self, st, consts, **kw):
         after.append(1)
-        return real(self, st, consts)
+        return real(self, st, consts, **kw)
 
     monkeypatch.setattr(cls, "run_chunk", counting)
     resumed = run(checkpoint=ckpt)

@@ -7,6 +7,7 @@ agent (`imrl_jax.agents.tasks.continue_protocol`). A success is terminal (target
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,9 @@ from imrl_jax.agents.tasks import (
     records_to_arrays,
     run_lanes,
     run_signature,
+    scan_in_blocks,
     step_cap,
+    variate_block,
 )
 from imrl_jax.config import to_dict
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
@@ -94,6 +97,7 @@ class FlatAgent:
         self.params = config.env
         self.bounds = self.env.bounds
         self._chunk = jax.jit(self._scan_chunk)
+        self._chunk_donated = jax.jit(self._scan_chunk, donate_argnums=0)  # as tasks.TaskAgent
 
     def init(self, key: jax.Array) -> FlatState:
         c = self.config
@@ -159,9 +163,8 @@ class FlatAgent:
 
     def _scan_chunk(self, st: FlatState, _unused) -> FlatState:
         """A chunk of steps of a batch of lanes (leading axis); the protocol runs only on steps where some lane's
-        episode ended (the same numbers as stepping each lane, bit for bit: tested)."""
-        keys = jax.vmap(jax.random.split)(st.key)  # one threefry call per lane for the chunk (tasks.TaskAgent)
-        us = jax.vmap(lambda k: jax.random.uniform(k, (self.config.chunk_steps, self.n_uniforms)))(keys[:, 1])
+        episode ended (the same numbers as stepping each lane, bit for bit: tested). The variates:
+        `tasks.scan_in_blocks`."""
         learn, end = jax.vmap(self._learn), jax.vmap(self._end)
 
         def body(st, u):
@@ -171,11 +174,11 @@ class FlatAgent:
                               lambda: st.replace(env_state=env_state, s=s_next))
             return st, None
 
-        st, _ = jax.lax.scan(body, st.replace(key=keys[:, 0]), jnp.swapaxes(us, 0, 1))
-        return st
+        return scan_in_blocks(body, st, self.config.chunk_steps, self.n_uniforms)
 
-    def run_chunk(self, st: FlatState, consts=None) -> FlatState:
-        return self._chunk(st, consts)
+    def run_chunk(self, st: FlatState, consts=None, donate: bool = False) -> FlatState:
+        """`chunk_steps` steps of a batch of lanes (jitted); `donate` consumes `st` (`tasks.TaskAgent.run_chunk`)."""
+        return (self._chunk_donated if donate else self._chunk)(st, consts)
 
 
 def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = True,
@@ -189,9 +192,10 @@ def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = T
         raise ValueError(f"seeds must be distinct, got {seeds}")
     agent = FlatAgent(config)
     carry = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
-    carry, steps, timings = run_lanes(agent.run_chunk, carry, None, config.n_episodes, config.chunk_steps,
-                                      step_cap(config), progress, "flat", checkpoint,
-                                      run_signature(config, layout="action_last", seeds=seeds), checkpoint_every_s)
+    signature = run_signature(config, layout="action_last", variates=variate_block(config.chunk_steps), seeds=seeds)
+    carry, steps, timings = run_lanes(functools.partial(agent.run_chunk, donate=True), carry, None, config.n_episodes,
+                                      config.chunk_steps, step_cap(config), progress, "flat", checkpoint, signature,
+                                      checkpoint_every_s)
     lengths, tasks, solved = records_to_arrays(carry.record)
     return TaskResults(config=config, seeds=seeds, steps_per_episode=lengths, tasks=tasks, solved=solved,
                        total_steps=steps, timings=timings, label="flat")

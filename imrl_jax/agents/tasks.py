@@ -40,6 +40,7 @@ the task policy learn to leave such a region. Their values live in the same per-
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -271,6 +272,49 @@ def load_task_results(folder: str | Path, config=None) -> TaskResults:
     )
 
 
+VARIATE_BLOCK = 1_000  # steps whose uniform variates a lane draws in one call (`scan_in_blocks`)
+
+
+def variate_block(chunk_steps: int) -> int:
+    """Steps per draw of a lane's uniform variates in a chunk of `chunk_steps`: gcd(chunk_steps, VARIATE_BLOCK),
+    so a chunk of any multiple of 1 000 steps draws the same stream (the results do not depend on chunk_steps)."""
+    return math.gcd(int(chunk_steps), VARIATE_BLOCK)
+
+
+def scan_in_blocks(body: Callable, st, chunk_steps: int, n_uniforms: int):
+    """`chunk_steps` steps of a batch of lanes: body(st, u) -> (st, None) with u (lanes, n_uniforms), st.key
+    (lanes, 2) the lanes' keys. Each block of `variate_block(chunk_steps)` steps first splits every lane's key and
+    draws the block's variates from one half in one call (on CPU each `jax.random` call is a rolled loop: one call
+    per step cost a fifth of a step, session 9). Blocks, not the whole chunk: a chunk's variates in one array (30 MB
+    for 10 lanes × 20 000 steps) were allocated afresh and transposed on every call and fell out of the cache
+    (docs/tasks.md, session 12). `chunk_variates` gives one lane's variates for stepping by hand."""
+    block = variate_block(chunk_steps)
+
+    def one_block(st, _):
+        keys = jax.vmap(jax.random.split)(st.key)
+        us = jax.vmap(lambda k: jax.random.uniform(k, (block, n_uniforms)))(keys[:, 1])
+        st, _ = jax.lax.scan(body, st.replace(key=keys[:, 0]), jnp.swapaxes(us, 0, 1))
+        return st, None
+
+    return jax.lax.scan(one_block, st, None, length=chunk_steps // block)[0]
+
+
+def chunk_variates(key: jax.Array, chunk_steps: int, n_uniforms: int) -> tuple[jax.Array, jax.Array]:
+    """What `scan_in_blocks` draws for one lane with key `key`: (the lane's key after the chunk, variates
+    (chunk_steps, n_uniforms) in step order)."""
+    block, us = variate_block(chunk_steps), []
+    for _ in range(chunk_steps // block):
+        key, k_u = jax.random.split(key)
+        us.append(jax.random.uniform(k_u, (block, n_uniforms)))
+    return key, jnp.concatenate(us)
+
+
+def _own_buffers(tree):
+    """A copy of `tree` with a buffer of its own per leaf (a chunk that donates its input must not get one array
+    twice, as `init` gives s and s_start, nor an array the caller still holds)."""
+    return jax.tree.map(jnp.copy, tree)
+
+
 def _take(tree, idx: np.ndarray):
     return jax.tree.map(lambda x: x[jnp.asarray(idx)], tree)
 
@@ -286,7 +330,8 @@ def run_lanes(
     """Host loop shared by both agents: call the jitted chunk until every lane has `n_episodes` episodes (or the
     step cap). chunk_fn(carry, consts) -> carry, both with a leading lane axis (consts may be None);
     carry.record is the lanes' EpisodeRecord. Returns (carry, total_steps, timings); total_steps is what the
-    longest-running lane ran.
+    longest-running lane ran. chunk_fn may donate its carry (`run_chunk(..., donate=True)`): each call gets buffers
+    that nothing else holds, and the carry passed in stays valid.
 
     A lane that has its episodes leaves the batch: the next chunks run only the lanes still going (one compile per
     new batch size). A lane's numbers do not depend on the batch it runs in (tested), so this only saves the steps
@@ -317,7 +362,8 @@ def run_lanes(
     counts = np.array(jax.device_get(carry.record.count))  # a writable host copy
     n_lanes = int(counts.shape[0])
     active = np.flatnonzero(counts < n_episodes)
-    sub, sub_consts = (carry, consts) if len(active) == n_lanes else (_take(carry, active), _take(consts, active))
+    sub, sub_consts = ((_own_buffers(carry), consts) if len(active) == n_lanes
+                       else (_take(carry, active), _take(consts, active)))
     new_shape = True  # the first chunk of a batch size includes its compile
     while steps < cap and len(active):
         tc = time.perf_counter()
@@ -531,6 +577,9 @@ class TaskAgent:
         self.n_options = int(n_options)
         self.n_choices = self.n_options + self.env.n_actions
         self._chunk = jax.jit(self._scan_chunk)
+        # Donating the lane state lets XLA update the value tables in place; otherwise every call copies them
+        # (~100 MB for 10 lanes) into fresh pages (docs/tasks.md, session 12).
+        self._chunk_donated = jax.jit(self._scan_chunk, donate_argnums=0)
 
     def init(self, key: jax.Array, skills: Skills) -> TaskState:
         c = self.config
@@ -697,10 +746,7 @@ class TaskAgent:
         """A chunk of steps of a batch of lanes (leading axis). The scan runs over the batch, not one lane: the
         top level's work (a choice, an update) and the protocol are skipped on a step where no lane of the batch
         needs them, which with skills running for tens of steps and episodes for thousands is most steps (the
-        result is the same as stepping every lane, bit for bit: tested)."""
-        # One threefry call per lane for the whole chunk's variates: per step, the calls were a fifth of the step.
-        keys = jax.vmap(jax.random.split)(st.key)
-        us = jax.vmap(lambda k: jax.random.uniform(k, (self.config.chunk_steps, self.n_uniforms)))(keys[:, 1])
+        result is the same as stepping every lane, bit for bit: tested). The variates: `scan_in_blocks`."""
         choose, move, learn = jax.vmap(self._choose), jax.vmap(self._move), jax.vmap(self._learn)
         protocol, top = jax.vmap(self._protocol), jax.vmap(self._top_update)
 
@@ -718,11 +764,12 @@ class TaskAgent:
                                  lambda s: s.top_w, st)
             return st.replace(top_w=top_w), None
 
-        st, _ = jax.lax.scan(body, st.replace(key=keys[:, 0]), jnp.swapaxes(us, 0, 1))
-        return st
+        return scan_in_blocks(body, st, self.config.chunk_steps, self.n_uniforms)
 
-    def run_chunk(self, st: TaskState, skills: Skills) -> TaskState:
-        return self._chunk(st, skills)
+    def run_chunk(self, st: TaskState, skills: Skills, donate: bool = False) -> TaskState:
+        """`chunk_steps` steps of a batch of lanes (jitted). With `donate` the call consumes `st`: its arrays
+        are deleted and must not be used afterwards (faster: the tables are updated in place)."""
+        return (self._chunk_donated if donate else self._chunk)(st, skills)
 
 
 def run_tasks_batch(
@@ -756,9 +803,11 @@ def run_tasks_batch(
     skills = stack_skills(parts, config.n_valleys)
     agent = TaskAgent(config, int(skills.option_w.shape[1]))
     carry = jax.vmap(agent.init)(jnp.stack(keys), skills)
-    signature = run_signature(config, layout="action_last", labels=labels, sources=[
+    signature = run_signature(config, layout="action_last", variates=variate_block(config.chunk_steps),
+                              labels=labels, sources=[
         [src if isinstance(src, str | Path) else "dict", se, ix] for src, se, ix in sources])
-    carry, steps, timings = run_lanes(agent.run_chunk, carry, skills, config.n_episodes, config.chunk_steps,
+    chunk = functools.partial(agent.run_chunk, donate=True)
+    carry, steps, timings = run_lanes(chunk, carry, skills, config.n_episodes, config.chunk_steps,
                                       step_cap(config), progress, "tasks " + "+".join(labels), checkpoint, signature,
                                       checkpoint_every_s)
     lengths, tasks, solved = records_to_arrays(carry.record)
