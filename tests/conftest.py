@@ -1,4 +1,24 @@
 import os
+import shutil
+import tempfile
 
 # Tests run with JAX on CPU (the brief); set before jax is imported anywhere.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+# Many tests compile the same programs (the same agent, config and shapes built anew in each test, and the worker
+# processes that the multi-process tests start). JAX's persistent compilation cache, in a folder of this run that
+# the xdist workers and their subprocesses share, compiles each once: measured on the project's 2-core CPU, 25 %
+# less CPU time for the whole suite (README.md). The folder is this run's alone, so a run's time is that
+# of a fresh machine, and it is removed when the run ends. A cache folder set by the user is left as it is.
+# The first process of a run (the xdist controller) names the folder; its workers inherit the environment.
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="imrl-jax-tests-jax-cache-")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    # The process that made the folder (the xdist controller, or a run without workers) removes it at the end.
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
