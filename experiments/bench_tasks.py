@@ -10,8 +10,9 @@ synthetic snapshot of `fig7_tasks.py --bench`):
 1. the whole chunk (`TaskAgent.run_chunk(..., donate=True)`, as `run_lanes` calls it; compile excluded) per step
    and per lane-step for each lane count;
 2. the parts of a step alone, for 10 lanes, each in a `lax.scan` of --steps steps on inputs drawn beforehand:
-   the nearest-node search, one skill value lookup, a lookup and an update, the skill's two lookups and its
-   update (as a step runs them), the domain step with the scaled observation, one top-level lookup;
+   the nearest-node search (as a step runs it, and the session-12 form by index), one skill value lookup, a lookup
+   and an update, the skill's two lookups and its update (as a step runs them), the domain step with the scaled
+   observation, one top-level lookup;
 3. with --shortcuts, two exact shortcuts of the nearest-node search, measured on the states of a real run
    (docs/tasks.md, session 12): how often a lane (and every lane of the batch of 10) may skip the search because
    s' is within a safe radius of the last nearest node; and what share of the nodes lie on a cluster boundary of
@@ -124,7 +125,10 @@ def parts(snap, args) -> None:
 
     # The read-only parts return their values as scan outputs, so that nothing but the part itself is timed.
     cases = [
-        ("nearest-node search", None, lambda c, x: (c, jax.vmap(options.nearest_cluster)(skills.table, x[0]))),
+        ("nearest-node search (as a step runs it)", None,
+         lambda c, x: (c, jax.vmap(options.nearest_cluster_frozen)(skills.nodes, x[0]))),
+        ("nearest-node search, by index (session 12)", None,
+         lambda c, x: (c, jax.vmap(options.nearest_cluster)(skills.table, x[0]))),
         ("skill value lookup", None, lambda c, x: (c, lookup(oc, st.option_w, x[0], x[1]))),
         ("skill lookup + update", st.option_w, lookup_update),
         ("skill: two lookups + update", st.option_w, two_lookups_update),
@@ -136,7 +140,7 @@ def parts(snap, args) -> None:
     for name, carry, body in cases:
         f = jax.jit(lambda c, xs, body=body: jax.lax.scan(body, c, xs))
         dt = best_of(lambda f=f, carry=carry: f(carry, xs)) / steps
-        print(f"   {name:36s} {dt * 1e6:6.2f} us per step", flush=True)
+        print(f"   {name:44s} {dt * 1e6:6.2f} us per step", flush=True)
 
 
 def shortcuts(snap, args) -> None:

@@ -154,3 +154,39 @@ def test_skill_update_matches_a_scalar_reference_for_both_rules():
                 want = np.asarray(cmac.update(params, jnp.asarray(want), jnp.asarray(s), action, y, 1.0, slot))
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
             assert not bool(learners[0])
+
+
+def test_frozen_search_gives_the_cluster_of_the_first_nearest_node():
+    """`nearest_cluster_frozen` against a plain numpy reference (first index at the smallest distance), with
+    invalid slots, exact ties between nodes of different clusters, cluster ids up to 40, NaN and an empty table."""
+    rng = np.random.default_rng(3)
+    n = 50
+    nodes = rng.random((n, 4)).astype(np.float32)
+    nodes[7] = nodes[30]  # exact tie, other clusters
+    nodes[12] = nodes[3]
+    cluster = rng.integers(0, 41, n)
+    cluster[[7, 30, 3, 12]] = [9, 2, 17, 5]
+    valid = rng.random(n) < 0.8
+    valid[[3, 7, 12, 30]] = True
+    table = opt.SkillTable(nodes=jnp.asarray(nodes), node_cluster=jnp.asarray(np.where(valid, cluster, -1)),
+                           node_valid=jnp.asarray(valid), option_src=jnp.full(2, -1), option_dst=jnp.full(2, -1),
+                           option_valid=jnp.array([True, False]))
+    fn = opt.frozen_nodes(table)
+    assert float(fn.k) == 64
+    search = jax.jit(opt.nearest_cluster_frozen)
+    queries = [rng.random(4).astype(np.float32) for _ in range(200)] + [nodes[30], nodes[3], nodes[7] + 1e-3]
+    for s in queries:
+        d2 = np.where(valid, ((nodes - s) ** 2).sum(1), np.inf)
+        want = int(cluster[np.argmin(d2)])
+        assert int(search(fn, jnp.asarray(s))) == want == int(opt.nearest_cluster(table, jnp.asarray(s)))
+    assert int(search(fn, jnp.asarray(nodes[30]))) == 9  # the tie goes to the first node, index 7
+    assert int(search(fn, jnp.asarray(nodes[3]))) == 17
+    nan = jnp.array([np.nan, 0.5, 0.5, 0.5], jnp.float32)
+    assert int(search(fn, nan)) == int(opt.nearest_cluster(table, nan))
+    empty = opt.SkillTable.empty(16, 2, 4)
+    assert int(search(opt.frozen_nodes(empty), jnp.zeros(4))) == -1
+    with pytest.raises(ValueError, match="power of two"):
+        opt.frozen_nodes(table, k=48)
+    with pytest.raises(ValueError, match="2\\*\\*24"):
+        opt.frozen_nodes(opt.SkillTable.empty(1 << 15, 2, 4).replace(
+            node_cluster=jnp.full(1 << 15, 1000, jnp.int32)))

@@ -428,6 +428,7 @@ class Skills:
     option_offsets: jax.Array  # (O, tilings, d)
     option_w: jax.Array  # (O, n_actions, tilings, tiles)
     cut_off: jax.Array  # (C,) bool per cluster id: no chain of skills from it reaches every valley
+    nodes: options.FrozenNodes  # the table's nodes laid out for the step's search (`options.nearest_cluster_frozen`)
 
 
 def read_snapshot(snapshot: str | Path | dict) -> dict[str, np.ndarray]:
@@ -541,8 +542,10 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys
     cut_off = np.zeros((len(parts), n_clusters), bool)
     for k, c in enumerate(cuts):
         cut_off[k, : len(c)] = c
+    k = max(int(options.frozen_nodes(tb).k) for tb in tables)
+    nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, k) for tb in tables])
     return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws),
-                  cut_off=jnp.asarray(cut_off))
+                  cut_off=jnp.asarray(cut_off), nodes=nodes)
 
 
 # ----------------------------------------------------------------------------------------------- device
@@ -589,7 +592,7 @@ class TaskAgent:
         obs, env_state = first_task(self.env, k_env, self.params, allowed_tasks(c))
         s = scale(obs, self.bounds)
         return TaskState(
-            env_state=env_state, s=s, cluster=options.nearest_cluster(skills.table, s),
+            env_state=env_state, s=s, cluster=options.nearest_cluster_frozen(skills.nodes, s),
             choice=jnp.zeros((), jnp.int32), need_choice=jnp.asarray(True), s_start=s, smdp=qlearning.smdp_start(),
             option_w=cmac.to_action_last(skills.option_w), top_cmac=top_cmac,
             top_w=cmac.init_weights(top_cmac, self.n_choices, c.top_init_value), key=k_run,
@@ -697,13 +700,13 @@ class TaskAgent:
         if c.timeout_reset:
             reset = truncated & ~terminated
             s_after = jnp.where(reset, scale(self.env.get_obs(env_state), self.bounds), s_next)
-            cluster_after = options.nearest_cluster(table, s_after)
+            cluster_after = options.nearest_cluster_frozen(skills.nodes, s_after)
             # The step that timed out learns as if s' were still in c(s): s' is one step from s, and this is one
             # step in 10⁴.
             cluster_next = jnp.where(reset, st.cluster, cluster_after)
         else:
             s_after = s_next
-            cluster_after = cluster_next = options.nearest_cluster(table, s_next)
+            cluster_after = cluster_next = options.nearest_cluster_frozen(skills.nodes, s_next)
 
         # 4. The running skill learns from its pseudo-reward only.
         trace = st.trace

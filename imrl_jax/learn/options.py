@@ -108,6 +108,47 @@ def nearest_cluster(table: SkillTable, s: jax.Array) -> jax.Array:
     return jnp.where(jnp.any(table.node_valid), table.node_cluster[i], -1)
 
 
+@struct.dataclass
+class FrozenNodes:
+    """A table's nodes laid out for `nearest_cluster_frozen`, for a phase in which they do not move (the task
+    phase). Shapes: d = state dim, N = node capacity."""
+
+    nodes_fm: jax.Array  # (d, N) float32, feature-major
+    valid: jax.Array  # (N,) bool
+    # (N,) float32: node index · k + cluster + 1. Among the nodes at the smallest distance the smallest key is the
+    # first node's, and it carries that node's cluster: the search needs no gather by index.
+    key: jax.Array
+    k: jax.Array  # () float32, a power of two above every cluster + 1
+
+
+def frozen_nodes(table, k: int | None = None) -> FrozenNodes:
+    """Host side: `FrozenNodes` of a table (numpy arrays or a SkillTable of one seed). k: the key's power of two
+    (None: the smallest above every cluster + 1; give one k to stack tables). Raises when index · k + cluster + 1
+    could exceed 2²⁴ (float32 would no longer hold every key exactly)."""
+    nodes = np.asarray(table.nodes, np.float32)
+    cluster = np.asarray(table.node_cluster, np.int64)
+    n = nodes.shape[0]
+    need = int(max(cluster.max(initial=-1), -1)) + 2
+    k = int(2 ** int(np.ceil(np.log2(max(need, 2))))) if k is None else int(k)
+    if k < need or k & (k - 1):
+        raise ValueError(f"k must be a power of two >= max cluster + 2 = {need}, got {k}")
+    if n * k > 1 << 24:
+        raise ValueError(f"{n} nodes with cluster ids up to {need - 2}: index · {k} exceeds 2**24")
+    return FrozenNodes(nodes_fm=jnp.asarray(nodes.T.copy()), valid=jnp.asarray(np.asarray(table.node_valid, bool)),
+                       key=jnp.asarray(np.arange(n) * k + cluster + 1, jnp.float32), k=jnp.float32(k))
+
+
+def nearest_cluster_frozen(fn: FrozenNodes, s: jax.Array) -> jax.Array:
+    """`nearest_cluster` on a table laid out by `frozen_nodes`: the same answer (ties and NaN included), 1.5–2.5×
+    faster on a CPU. XLA's CPU backend runs the gather of the nearest node's cluster by its index, after the two
+    reductions, as a slow separate loop; here the second reduction yields the cluster itself."""
+    d2 = jnp.where(fn.valid, ops.sq_dist(fn.nodes_fm, s), jnp.inf)
+    m = jnp.min(d2)
+    key = jnp.min(jnp.where((d2 == m) | jnp.isnan(d2), fn.key, jnp.inf))
+    cluster = (key - jnp.floor(key / fn.k) * fn.k - 1).astype(jnp.int32)
+    return jnp.where(jnp.any(fn.valid), cluster, -1)
+
+
 def available_in_cluster(table: SkillTable, cluster: jax.Array) -> jax.Array:
     """(O,) bool: exploration always; skill o iff valid and src[o] == cluster (never when cluster is −1)."""
     skills = table.option_valid & (table.option_src == cluster) & (cluster >= 0)
