@@ -5,7 +5,7 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
     python experiments/fig7_tasks.py --quick                  # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
     python experiments/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
 
-The settings of the last whole Figure 7 (docs/tasks.md, sessions 9 to 12): discount 0.999 for every learner of the task
+The settings of the last whole Figure 7 (docs/tasks.md, sessions 9 to 13): discount 0.999 for every learner of the task
 phase and the skills, and after a timeout a fresh task from rest in its start floor:
 
     python experiments/fig7_tasks.py --dev-set options.gamma=0.999 --task-set options.gamma=0.999 \
