@@ -139,9 +139,10 @@ def frozen_nodes(table, k: int | None = None) -> FrozenNodes:
 
 
 def nearest_cluster_frozen(fn: FrozenNodes, s: jax.Array) -> jax.Array:
-    """`nearest_cluster` on a table laid out by `frozen_nodes`: the same answer (ties and NaN included), 1.5–2.5×
-    faster on a CPU. XLA's CPU backend runs the gather of the nearest node's cluster by its index, after the two
-    reductions, as a slow separate loop; here the second reduction yields the cluster itself."""
+    """`nearest_cluster` on a table laid out by `frozen_nodes`: the same answer (ties and NaN included). The second
+    reduction yields the cluster itself, with no gather by the nearest node's index; on XLA's CPU backend that made
+    the task phase's whole 10-lane step ~1.45× faster, though the two forms cost the same when timed alone
+    (docs/tasks.md, session 13)."""
     d2 = jnp.where(fn.valid, ops.sq_dist(fn.nodes_fm, s), jnp.inf)
     m = jnp.min(d2)
     key = jnp.min(jnp.where((d2 == m) | jnp.isnan(d2), fn.key, jnp.inf))
