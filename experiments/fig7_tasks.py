@@ -108,8 +108,11 @@ def main(argv=None):
     ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
     ap.add_argument("--max-episode-steps", type=int, default=10_000, help="episode cap (paper: 10⁴)")
     ap.add_argument("--smooth", type=int, default=50, help="moving-average width in episodes for the plot")
-    ap.add_argument("--batch", choices=("setting", "all"), default="setting",
-                    help="vmap the seeds of one setting per call, or all skill settings in one call")
+    ap.add_argument("--batch", choices=("pool", "setting", "all"), default="pool",
+                    help="pool: every setting's lanes through one full batch per process, a finished lane's slot "
+                         "taken by the next lane (imrl_jax.agents.lane_pool); setting: the seeds of one setting per "
+                         "call; all: all skill settings in one call")
+    ap.add_argument("--pool-batch", type=int, default=10, help="lanes per batch with --batch pool (default 10)")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat agent")
     ap.add_argument("--out", default="results/fig7")
     ap.add_argument("--dev-set", action="append", default=[], metavar="KEY=VALUE",
@@ -200,7 +203,15 @@ def main(argv=None):
     processes = min(args.processes or processes_for(len(items)), len(items))
     parallel = args.batch == "setting" and processes > 1
     timings["processes"] = processes if parallel else 1
-    if parallel:
+    if args.batch == "pool" and (to_run or len(items)):
+        processes = args.processes or len(cpu_cores())
+        timings["processes"] = processes
+        run_pool_figure(tcfg, fcfg, [(labels[k], snapshots[k]) for k in order], seeds, out, processes,
+                        args.pool_batch, flat=not args.no_flat and not results_io.is_finished(out / "flat"))
+        for k in to_run:
+            results[labels[k]] = load_same_config(out / labels[k], tcfg)
+        groups = []
+    elif parallel:
         # One setting per process, each pinned to a core of its own; the settings queue for the cores
         # (map_on_cores). The flat agent is one of them, and is read back below.
         map_on_cores(T.run_and_save, [(([item],), {}) for item in items], cores=cpu_cores()[:processes])
@@ -242,6 +253,42 @@ def main(argv=None):
           f"(development {timings['development_s']:.0f} s, skills {timings['skills_s']:.0f} s, "
           f"flat {timings.get('flat_s', 0):.0f} s" + (f"; skills and flat side by side in {processes} processes)"
                                                        if parallel else ")"))
+
+
+def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batch: int, flat: bool) -> None:
+    """The task phase of `settings` [(label, snapshot)] (and the flat agent) through lane pools, one process per
+    core, all sharing one queue of lanes (longest settings first, flat first of all so that the other processes
+    fill their batches meanwhile) and a compilation cache; each setting is collected into --out/<label>/ once its
+    lanes are done. Lanes held by the pool checkpoints of an interrupted run go on from there."""
+    import shutil
+    import tempfile
+
+    from imrl_jax.agents import lane_pool as LP
+
+    parts = [T.skills_from_snapshot(T.read_snapshot(snap), i, tcfg, str(snap)) for _, snap in settings
+             for i in range(len(seeds))]
+    cap = T.skills_capacity(parts, tcfg.n_valleys) if parts else T.Capacity(1, 1, 1, 2)
+    resume, held = LP.resume_items(out)
+    items = ([{"kind": "flat", "label": "flat", "seeds": seeds, "folder": str(out / "flat"),
+               "checkpoint": str(out / "checkpoint_flat.pkl")}] if flat else [])
+    items = resume + items + [it for lab, snap in settings for it in LP.lane_items(lab, snap, seeds, out / lab)
+                              if (lab, it["index"]) not in held]
+    print(f"lane pool: {len(items)} items over {processes} processes, batch {batch}, capacity {tuple(cap)}"
+          + (f", {len(resume)} pool checkpoints resumed" if resume else ""), flush=True)
+    LP.WorkQueue.create(out, items, cap)
+    cache = tempfile.mkdtemp(prefix="imrl-jax-fig7-cache-")
+    try:
+        kw = {"cache_dir": cache}
+        if processes > 1:
+            map_on_cores(LP.pool_worker, [((str(out), tcfg, fcfg, batch), kw)] * processes,
+                         cores=cpu_cores()[:processes])
+        else:
+            LP.pool_worker(str(out), tcfg, fcfg, batch, **kw)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    for lab, _ in settings:
+        if not results_io.is_finished(out / lab):
+            LP.collect(tcfg, lab, seeds, out / lab)
 
 
 def bench(steps: int, runs: str) -> None:

@@ -47,7 +47,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -519,31 +519,65 @@ def cut_off_clusters(env: MultiValley, table) -> np.ndarray:
     return out
 
 
-def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys: int = 2) -> Skills:
-    """Stack lanes, trimming the node and option capacities to what some lane uses (a smaller nearest-node search
-    and smaller value tables; nodes and skills are filled from index 0 by `options.build`)."""
+class Capacity(NamedTuple):
+    """Array capacities of a batch of lanes' skills (`stack_skills`): node slots, option slots, cluster ids (the
+    `cut_off` length) and the frozen search's key multiplier k (a power of two). A lane's numbers do not depend on
+    them as long as they hold its own skills (tested), so lanes of different settings can share a batch."""
+
+    nodes: int
+    options: int
+    clusters: int
+    k: int
+
+    def union(self, other: Capacity) -> Capacity:
+        return Capacity(*(max(a, b) for a, b in zip(self, other, strict=True)))
+
+
+def skills_capacity(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys: int = 2) -> Capacity:
+    """The smallest `Capacity` that holds every lane of `parts` (nodes and skills are filled from index 0 by
+    `options.build`)."""
+    env = MultiValley(n_valleys)
     n_nodes = max(1, max(int(np.flatnonzero(t["node_valid"]).max(initial=-1)) + 1 for t, _, _ in parts))
     n_opts = max(1, max(int(np.flatnonzero(t["option_valid"]).max(initial=0)) + 1 for t, _, _ in parts))
+    n_clusters = max(1, max(len(cut_off_clusters(env, SimpleNamespace(**t))) for t, _, _ in parts))
+    k = max(int(options.frozen_nodes(SimpleNamespace(**t)).k) for t, _, _ in parts)
+    return Capacity(n_nodes, n_opts, n_clusters, k)
+
+
+def _fit(a: np.ndarray, n: int, fill) -> np.ndarray:
+    """`a` cut or padded with `fill` to n entries along its first axis."""
+    a = np.asarray(a)
+    if a.shape[0] >= n:
+        return a[:n]
+    return np.concatenate([a, np.full((n - a.shape[0], *a.shape[1:]), fill, a.dtype)])
+
+
+def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys: int = 2,
+                 capacity: Capacity | None = None) -> Skills:
+    """Stack lanes, trimming the node and option capacities to what some lane uses (a smaller nearest-node search
+    and smaller value tables), or fitting them to `capacity` (at least `skills_capacity(parts)`; a ValueError
+    names what does not fit)."""
+    need = skills_capacity(parts, n_valleys)
+    cap = need if capacity is None else Capacity(*capacity)
+    short = [f for f, a, b in zip(Capacity._fields, cap, need, strict=True) if a < b]
+    if short:
+        raise ValueError(f"capacity {tuple(cap)} is too small for these skills (need {tuple(need)}): {short}")
     env = MultiValley(n_valleys)
-    cuts = [cut_off_clusters(env, SimpleNamespace(**t)) for t, _, _ in parts]
-    n_clusters = max(1, max(len(c) for c in cuts))
-    tables, offs, ws = [], [], []
-    for t, off, w in parts:
+    tables, offs, ws, cut_off = [], [], [], np.zeros((len(parts), cap.clusters), bool)
+    for i, (t, off, w) in enumerate(parts):
         tables.append(SkillTable(
-            nodes=jnp.asarray(t["nodes"][:n_nodes], jnp.float32),
-            node_cluster=jnp.asarray(t["node_cluster"][:n_nodes], jnp.int32),
-            node_valid=jnp.asarray(t["node_valid"][:n_nodes], bool),
-            option_src=jnp.asarray(t["option_src"][:n_opts], jnp.int32),
-            option_dst=jnp.asarray(t["option_dst"][:n_opts], jnp.int32),
-            option_valid=jnp.asarray(t["option_valid"][:n_opts], bool),
+            nodes=jnp.asarray(_fit(t["nodes"], cap.nodes, 0.0), jnp.float32),
+            node_cluster=jnp.asarray(_fit(t["node_cluster"], cap.nodes, -1), jnp.int32),
+            node_valid=jnp.asarray(_fit(t["node_valid"], cap.nodes, False), bool),
+            option_src=jnp.asarray(_fit(t["option_src"], cap.options, -1), jnp.int32),
+            option_dst=jnp.asarray(_fit(t["option_dst"], cap.options, -1), jnp.int32),
+            option_valid=jnp.asarray(_fit(t["option_valid"], cap.options, False), bool),
         ))
-        offs.append(jnp.asarray(off[:n_opts], jnp.float32))
-        ws.append(jnp.asarray(w[:n_opts], jnp.float32))
-    cut_off = np.zeros((len(parts), n_clusters), bool)
-    for k, c in enumerate(cuts):
-        cut_off[k, : len(c)] = c
-    k = max(int(options.frozen_nodes(tb).k) for tb in tables)
-    nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, k) for tb in tables])
+        offs.append(jnp.asarray(_fit(off, cap.options, 0.0), jnp.float32))
+        ws.append(jnp.asarray(_fit(w, cap.options, 0.0), jnp.float32))
+        c = cut_off_clusters(env, SimpleNamespace(**t))
+        cut_off[i, : len(c)] = c
+    nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, cap.k) for tb in tables])
     return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws),
                   cut_off=jnp.asarray(cut_off), nodes=nodes)
 
@@ -624,8 +658,9 @@ class TaskAgent:
 
     @property
     def n_uniforms(self) -> int:
-        """Uniform variates one step uses: the choice's ε-greedy draw, the action's, the protocol's."""
-        return self.n_choices + 1 + self.env.n_actions + 1 + protocol_uniforms(self.env)
+        """Uniform variates one step uses: the choice's ε-greedy draw (two, whatever the option capacity), the
+        action's, the protocol's."""
+        return 2 + self.env.n_actions + 1 + protocol_uniforms(self.env)
 
     def agent_step(self, st: TaskState, skills: Skills, u: jax.Array | None = None) -> TaskState:
         """One step of one lane. u: the step's (n_uniforms,) uniform variates; None draws them from st.key (and
@@ -640,14 +675,13 @@ class TaskAgent:
         return st.replace(top_w=self._top_update(st, skills, ended, s_next, terminated, cluster_next, task))
 
     def _split_u(self, u: jax.Array) -> tuple[jax.Array, jax.Array]:
-        n_c = self.n_choices + 1
-        return u[..., :n_c], u[..., n_c:]
+        return u[..., :2], u[..., 2:]
 
     def _choose(self, st: TaskState, skills: Skills, u_choice: jax.Array) -> TaskState:
         """1. Where the last choice ended, choose anew (skill or primitive) by the task's top-level values."""
         avail = self.choices_available(skills.table, st.cluster, skills.cut_off)
         q_top = cmac.q_values(st.top_cmac, st.top_w, st.s, st.env_state.task)
-        chosen = qlearning.epsilon_greedy_u(u_choice, q_top, self.config.qlearning.epsilon, avail)
+        chosen = qlearning.epsilon_greedy_u2(u_choice, q_top, self.config.qlearning.epsilon, avail)
         return st.replace(
             choice=jnp.where(st.need_choice, chosen, st.choice),
             s_start=jnp.where(st.need_choice, st.s, st.s_start),

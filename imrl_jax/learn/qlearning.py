@@ -114,6 +114,25 @@ def epsilon_greedy_u(u: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None
     return jnp.where(explore, rand, greedy_u(u[1:], q, mask))
 
 
+def among_u(u: jax.Array, mask: jax.Array) -> jax.Array:
+    """The ⌊u·n⌋-th True entry of mask (n,) (n its count) for one uniform u in [0, 1): an index drawn uniformly
+    among the True entries by a single variate; 0 if there is none. Entries after the last True one do not change
+    the answer, so padding a choice set with slots that are never available leaves every draw as it was."""
+    c = jnp.cumsum(mask.astype(jnp.int32))
+    r = jnp.minimum(jnp.floor(u * c[-1]).astype(jnp.int32), c[-1] - 1)
+    return ops.argmax((mask & (c == r + 1)).astype(jnp.float32))
+
+
+def epsilon_greedy_u2(u: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None = None) -> jax.Array:
+    """`epsilon_greedy` from two variates u (2,): u[0] < ε explores, u[1] draws the random choice or breaks the
+    greedy ties (`among_u`). Unlike `epsilon_greedy_u` the draws do not depend on how many choices follow the last
+    available one, so a task agent's numbers do not depend on its option capacity (docs/tasks.md, session 14)."""
+    if mask is None:
+        mask = jnp.ones(q.shape, bool)
+    best = jnp.max(jnp.where(mask, q, -jnp.inf))
+    return among_u(u[1], jnp.where(u[0] < epsilon, mask, mask & (q == best)))
+
+
 def uniform_int(u: jax.Array, n: int) -> jax.Array:
     """An integer uniform on {0, ..., n−1} from a uniform variate u in [0, 1): () int32."""
     return jnp.minimum(jnp.floor(u * n).astype(jnp.int32), n - 1)

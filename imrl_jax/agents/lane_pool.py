@@ -1,0 +1,305 @@
+"""A pool of task-phase lanes: many settings' seeds through one batch of fixed size (Figure 7's speed).
+
+`run_tasks_batch` runs one setting's lanes together until the slowest is done; as lanes finish the batch shrinks,
+and a step of few lanes costs far more per lane (in the whole Figure 7 of session 13, 7.4 µs per lane-step with
+one lane left against 2.5 with ten). The pool keeps its batch full instead: when a lane has its episodes, the next
+lane waiting takes its slot, from the same setting or the next one claimed from a `WorkQueue` that several
+processes share. A lane's numbers do not depend on the batch it runs in, nor on its batch's capacities
+(`tasks.Capacity`; tested), so each setting's results are those of `run_tasks_batch` on its own, bit for bit,
+when every lane holds the same option capacity.
+
+    queue = WorkQueue.create(folder, items, capacity)      # the parent: the settings, longest first
+    run_pool(config, queue, batch=10, checkpoint=...)      # each worker process (`pool_worker`)
+
+A finished setting is written to its folder at once (`TaskResults.save`). With `checkpoint`, the pool's whole state
+(the lanes in the batch and those waiting, with their settings) is written there every `checkpoint_every_s`; the
+next run's queue hands that file to a worker (a "resume" item) and its lanes go on from where they were.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import functools
+import json
+import os
+import time
+import uuid
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imrl_jax.agents import tasks as T
+from imrl_jax.analysis import results as results_io
+
+NODE_BUCKET = 64  # node slots are padded to a multiple of this: fewer shapes to compile as the batch changes
+
+
+@dataclasses.dataclass
+class _Lane:
+    item: dict  # its queue item: label, snapshot, seed, index (its row in the setting's results), folder
+    parts: tuple  # (table, offsets, values) of its development seed, host arrays
+    state: Any = None  # the lane's TaskState as host arrays while it is out of the batch; None before it starts
+    steps: int = 0
+    core_s: float = 0.0  # its share of the chunks' wall time (a chunk's time over the lanes in it)
+
+
+class WorkQueue:
+    """Items shared by the worker processes through a JSON file in `folder`, claimed under an exclusive lock
+    (`fcntl.flock`). An item is a dict with "kind": "setting" (label, snapshot, seeds, folder), "flat" (label,
+    seeds, folder, checkpoint) or "resume" (file: a pool checkpoint of an interrupted run)."""
+
+    FILE, LOCK = "pool_queue.json", "pool_queue.lock"
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+
+    @classmethod
+    def create(cls, folder: str | Path, items: Sequence[dict], capacity: T.Capacity) -> WorkQueue:
+        q = cls(folder)
+        q.folder.mkdir(parents=True, exist_ok=True)
+        with q._locked():
+            results_io.write_json(q.folder / cls.FILE, {"capacity": list(capacity), "items": list(items)})
+        return q
+
+    @contextlib.contextmanager
+    def _locked(self):
+        with open(self.folder / self.LOCK, "a+") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    @property
+    def capacity(self) -> T.Capacity:
+        return T.Capacity(*results_io.read_json(self.folder / self.FILE)["capacity"])
+
+    def claim(self, resume_ok: bool = True) -> dict | None:
+        """The first item left (skipping "resume" items unless `resume_ok`), removed from the queue; None if none."""
+        with self._locked():
+            data = results_io.read_json(self.folder / self.FILE)
+            for i, item in enumerate(data["items"]):
+                if resume_ok or item["kind"] != "resume":
+                    del data["items"][i]
+                    results_io.write_json(self.folder / self.FILE, data)
+                    return item
+        return None
+
+
+def node_slots(parts: Sequence[tuple], cap: T.Capacity) -> int:
+    """Node capacity for a batch of these lanes: what the largest needs, rounded up to NODE_BUCKET (at most cap)."""
+    need = max(max(int(np.flatnonzero(t["node_valid"]).max(initial=-1)) + 1, 1) for t, _, _ in parts)
+    return min(cap.nodes, -(-need // NODE_BUCKET) * NODE_BUCKET)
+
+
+def _host(tree):
+    return jax.tree.map(lambda x: np.array(x), tree)  # a copy: the device buffers are donated to the next chunk
+
+
+def _row(tree, i: int):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _signature(config, cap: T.Capacity) -> dict:
+    return T.run_signature(config, layout="action_last", variates=T.variate_block(config.chunk_steps),
+                           choice_draw="u2", capacity=list(cap), pool=True)
+
+
+def lane_items(label: str, snapshot: str | Path, seeds: Sequence[int], folder: str | Path) -> list[dict]:
+    """Queue items for the lanes of one setting (lane k: development seed k, RNG seed seeds[k]) whose results are
+    not in `folder` yet."""
+    return [{"kind": "lane", "label": label, "snapshot": str(snapshot), "seed": int(s), "index": k,
+             "folder": str(folder)} for k, s in enumerate(seeds) if not _lane_file(folder, k).exists()]
+
+
+def _lane_file(folder: str | Path, index: int) -> Path:
+    return Path(folder) / f"lane_{index}.npz"
+
+
+def collect(config: T.TaskConfig, label: str, seeds: Sequence[int], folder: str | Path) -> T.TaskResults:
+    """A setting's results from the lane files the pool wrote into `folder`, saved there as `TaskResults`."""
+    rows = [results_io.read_npz(_lane_file(folder, k)) for k in range(len(seeds))]
+    lane_steps, core_s = int(sum(int(r["steps"]) for r in rows)), float(sum(float(r["core_s"]) for r in rows))
+    res = T.TaskResults(config=config, seeds=[int(s) for s in seeds], label=label,
+                        steps_per_episode=np.stack([r["steps_per_episode"] for r in rows]),
+                        tasks=np.stack([r["tasks"] for r in rows]), solved=np.stack([r["solved"] for r in rows]),
+                        total_steps=int(max(int(r["steps"]) for r in rows)),
+                        timings={"lane_steps": lane_steps, "core_s": core_s,
+                                 "lane_steps_per_core_s": lane_steps / max(core_s, 1e-9), "pool": True})
+    res.save(folder)
+    for k in range(len(seeds)):
+        _lane_file(folder, k).unlink()
+    return res
+
+
+def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: bool = True,
+             checkpoint: str | Path | None = None, checkpoint_every_s: float = 300.0, flat_config=None,
+             label: str = "pool") -> list[str]:
+    """Claim items from `queue` and run them until it is empty: lanes through a batch of `batch` (a finished lane
+    is written to its setting's folder as lane_<index>.npz; `collect` makes the setting's results of them), the
+    flat agent (with `flat_config`) on its own when claimed. Returns the files and folders written."""
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    cap = queue.capacity
+    agent = T.TaskAgent(config, cap.options)
+    init = jax.jit(jax.vmap(agent.init))
+    chunk = functools.partial(agent.run_chunk, donate=True)
+    n_ep, cap_steps = config.n_episodes, T.step_cap(config)
+    signature = _signature(config, cap)
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    pending: deque[_Lane] = deque()  # lanes of a resumed pool that wait for a slot
+    slots: list[_Lane] = []
+    written: list[str] = []
+    t0 = saved = time.perf_counter()
+    shapes_seen: set = set()
+    snapshots: dict[str, dict] = {}
+
+    def parts_of(item: dict) -> tuple:
+        if item["snapshot"] not in snapshots:
+            snapshots[item["snapshot"]] = T.read_snapshot(item["snapshot"])
+        return T.skills_from_snapshot(snapshots[item["snapshot"]], int(item["index"]), config, item["snapshot"])
+
+    def start(item: dict) -> _Lane:
+        ln = _Lane(item, parts_of(item))
+        sk = T.stack_skills([ln.parts], config.n_valleys, T.Capacity(node_slots([ln.parts], cap), *cap[1:]))
+        ln.state = _row(_host(init(jax.random.PRNGKey(int(item["seed"]))[None], sk)), 0)
+        return ln
+
+    def resume(path: Path) -> None:
+        ck = results_io.read_checkpoint(path)
+        if ck["signature"] != signature:
+            raise ValueError(f"{path} belongs to another run (its config or capacity differs); delete it")
+        for item, steps, core_s, state in ck["lanes"]:
+            pending.append(_Lane(item, parts_of(item), state=state, steps=steps, core_s=core_s))
+        if progress:
+            print(f"[{label}] resumed {len(ck['lanes'])} lanes from {path}", flush=True)
+
+    def write_ckpt() -> None:
+        results_io.write_checkpoint(ckpt, {"signature": signature, "lanes": [
+            (ln.item, ln.steps, ln.core_s, ln.state) for ln in [*slots, *pending]]})
+        results_io.write_json(ckpt.with_suffix(".json"), {"lanes": [[ln.item["label"], ln.item["index"]]
+                                                                    for ln in [*slots, *pending]]})
+
+    def finish(ln: _Lane) -> None:
+        lengths, tasks_, solved = T.records_to_arrays(ln.state.record)
+        path = _lane_file(ln.item["folder"], ln.item["index"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        results_io.write_npz(path, {"steps_per_episode": lengths, "tasks": tasks_, "solved": solved,
+                                    "steps": np.int64(ln.steps), "core_s": np.float64(ln.core_s)})
+        written.append(str(path))
+        if progress:
+            print(f"[{label}] {ln.item['label']} lane {ln.item['index']} done: {ln.steps / 1e6:.1f} M steps, "
+                  f"{ln.core_s:.0f} core-s", flush=True)
+
+    def to_host(carry) -> None:
+        host = _host(carry)
+        for k, ln in enumerate(slots):
+            ln.state = _row(host, k)
+
+    carry = consts = None
+    total_steps = 0
+    while True:
+        # Fill the free slots: waiting lanes first, then the next item of the queue.
+        while len(slots) < batch:
+            if pending:
+                if carry is not None:  # the batch changes: its lanes' states to the host first
+                    to_host(carry)
+                    carry = None
+                slots.append(pending.popleft())
+                continue
+            item = queue.claim(resume_ok=True)
+            if item is None:
+                break
+            if item["kind"] == "flat":
+                from imrl_jax.agents.flat import run_flat
+
+                if carry is not None:  # the batch waits on the host meanwhile
+                    to_host(carry)
+                    carry = None
+                r = run_flat(flat_config, item["seeds"], progress=progress, checkpoint=item.get("checkpoint"))
+                r.save(item["folder"])
+                written.append(str(item["folder"]))
+            elif item["kind"] == "resume":
+                resume(Path(item["file"]))
+                if ckpt is not None:  # its lanes are in this pool's checkpoint before the file goes
+                    if carry is not None:
+                        to_host(carry)
+                        carry = None
+                    write_ckpt()
+                Path(item["file"]).unlink(missing_ok=True)
+                Path(item["file"]).with_suffix(".json").unlink(missing_ok=True)
+            else:
+                if carry is not None:
+                    to_host(carry)
+                    carry = None
+                slots.append(start(item))
+        if not slots:
+            break
+        if carry is None:
+            parts = [ln.parts for ln in slots]
+            consts = T.stack_skills(parts, config.n_valleys, T.Capacity(node_slots(parts, cap), *cap[1:]))
+            carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots])
+        shape = (len(slots), int(consts.nodes.valid.shape[1]))
+        tc = time.perf_counter()
+        carry = chunk(carry, consts)
+        counts = np.asarray(jax.device_get(carry.record.count))
+        dt = time.perf_counter() - tc
+        total_steps += config.chunk_steps
+        new = shape not in shapes_seen
+        shapes_seen.add(shape)
+        for ln in slots:
+            ln.steps += config.chunk_steps
+            ln.core_s += dt / len(slots)
+        done = (counts >= n_ep) | (np.array([ln.steps for ln in slots]) >= cap_steps)
+        if progress and (done.any() or new or total_steps % (50 * config.chunk_steps) == 0):
+            print(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}  node slots {shape[1]}  "
+                  f"episodes {counts.min()}..{counts.max()} of {n_ep}" + (f"  (compiled, {dt:.1f} s)" if new else ""),
+                  flush=True)
+        if done.any():
+            to_host(carry)
+            carry = None
+            for ln, d in zip(slots, done, strict=True):
+                if d:
+                    finish(ln)
+            slots = [ln for ln, d in zip(slots, done, strict=True) if not d]
+        if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s and slots:
+            if carry is not None:
+                to_host(carry)
+            write_ckpt()
+            saved = time.perf_counter()
+    if ckpt is not None:
+        ckpt.unlink(missing_ok=True)
+        ckpt.with_suffix(".json").unlink(missing_ok=True)
+    return written
+
+
+def pool_worker(queue_folder: str, config: T.TaskConfig, flat_config=None, batch: int = 10, progress: bool = True,
+                checkpoint_every_s: float = 300.0, cache_dir: str | None = None) -> list[str]:
+    """A worker process of `imrl_jax.runtime.map_on_cores`: `run_pool` on the shared queue, with a checkpoint file
+    of its own in the queue's folder. `cache_dir`: a JAX compilation cache the workers share (same shapes, one
+    compile)."""
+    if cache_dir:
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    name = f"pool_{os.getpid()}_{uuid.uuid4().hex[:6]}"
+    return run_pool(config, WorkQueue(queue_folder), batch, progress, Path(queue_folder) / f"{name}.pkl",
+                    checkpoint_every_s, flat_config, label=name)
+
+
+def resume_items(folder: str | Path) -> tuple[list[dict], set[tuple[str, int]]]:
+    """The pool checkpoints an interrupted run left in `folder`, as queue items, and the lanes (label, index) they
+    hold."""
+    items, held = [], set()
+    for side in sorted(Path(folder).glob("pool_*.json")):
+        if side.name == WorkQueue.FILE or not side.with_suffix(".pkl").exists():
+            continue
+        items.append({"kind": "resume", "file": str(side.with_suffix(".pkl"))})
+        held |= {(lab, int(i)) for lab, i in json.loads(side.read_text())["lanes"]}
+    return items, held

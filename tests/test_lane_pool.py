@@ -1,0 +1,164 @@
+"""The lane pool (imrl_jax.agents.lane_pool): a lane's numbers do not depend on its batch's capacities, and a pool
+of settings gives each setting what it gives alone, also after an interruption."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_tasks import ADJACENT, SMALL, handmade_snapshot
+
+from imrl_jax.agents import lane_pool as P
+from imrl_jax.agents import tasks as T
+from imrl_jax.analysis import results as R
+from imrl_jax.envs.multivalley import EnvParams
+from imrl_jax.learn import qlearning as ql
+
+
+def test_among_u_draws_the_kth_available_entry_whatever_follows_the_last():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        n = int(rng.integers(1, 9))
+        mask = rng.random(n) < 0.5
+        u = float(rng.random())
+        true = np.flatnonzero(mask)
+        want = int(true[min(int(np.floor(u * len(true))), len(true) - 1)]) if len(true) else 0
+        assert int(ql.among_u(jnp.float32(u), jnp.asarray(mask))) == want
+        padded = np.concatenate([mask, np.zeros(int(rng.integers(1, 5)), bool)])  # slots never available
+        assert int(ql.among_u(jnp.float32(u), jnp.asarray(padded))) == want
+    # ε-greedy from two variates: greedy ties drawn among the best, exploration among all available
+    q, mask = jnp.asarray([1.0, 3.0, 3.0, 0.0, 3.0]), jnp.asarray([True, True, False, True, True])
+    assert [int(ql.epsilon_greedy_u2(jnp.asarray([0.5, u]), q, 0.1, mask)) for u in (0.1, 0.7)] == [1, 4]
+    assert [int(ql.epsilon_greedy_u2(jnp.asarray([0.05, u]), q, 0.1, mask)) for u in (0.1, 0.4, 0.6, 0.9)] == [
+        0, 1, 3, 4]
+
+
+def test_a_lane_does_not_depend_on_the_capacities_of_its_batch():
+    """The same lanes with more node, option and cluster slots and a larger search key: the same state after a
+    chunk, bit for bit (the primitives' columns of the top level sit after the option slots)."""
+    cfg = dataclasses.replace(SMALL, n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400,
+                              timeout_reset=True)
+    parts = [T.skills_from_snapshot(handmade_snapshot(2, skills=ADJACENT[:5]), i, cfg) for i in range(2)]
+    need = T.skills_capacity(parts)
+    big = T.Capacity(need.nodes + 70, need.options + 5, need.clusters + 3, need.k * 4)
+    out = {}
+    for name, cap in (("own", need), ("big", big)):
+        skills = T.stack_skills(parts, capacity=cap)
+        agent = T.TaskAgent(cfg, cap.options)
+        st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in (3, 4)]), skills)
+        st = agent.run_chunk(agent.run_chunk(st, skills), skills)
+        out[name] = (jax.device_get(st), cap.options)
+    (a, oa), (b, ob) = out["own"], out["big"]
+    assert int(a.record.count.min()) >= 3
+    for f in ("s", "cluster", "need_choice", "s_start", "key"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    for x, y in zip(jax.tree.leaves((a.env_state, a.record, a.smdp)), jax.tree.leaves((b.env_state, b.record, b.smdp)),
+                    strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(np.where(a.choice < oa, a.choice, a.choice - oa + ob), b.choice)
+    np.testing.assert_array_equal(a.option_w, b.option_w[:, :oa])
+    np.testing.assert_array_equal(a.top_w[..., :oa], b.top_w[..., :oa])
+    np.testing.assert_array_equal(a.top_w[..., oa:], b.top_w[..., ob:])
+    assert (a.top_w != 0).any()
+    with pytest.raises(ValueError, match="too small.*options"):
+        T.stack_skills(parts, capacity=need._replace(options=need.options - 1))
+
+
+CFG = dataclasses.replace(SMALL, n_episodes=4, chunk_steps=300)
+
+
+def _settings(tmp_path):
+    """Two settings of other option capacities and lane counts, as snapshot files."""
+    snaps = {"a": handmade_snapshot(3, n_options=12), "b": handmade_snapshot(2, n_options=6, skills=ADJACENT[:4])}
+    seeds = {"a": [0, 1, 2], "b": [5, 6]}
+    for k, v in snaps.items():
+        R.write_npz(tmp_path / f"{k}.npz", v)
+    items = [it for k in snaps for it in P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k)]
+    parts = [T.skills_from_snapshot(snaps[k], i, CFG) for k in snaps for i in range(len(seeds[k]))]
+    cap = T.skills_capacity(parts)
+    alone = {}
+    for k in snaps:  # each setting alone, at the pool's option capacity (its numbers do not depend on it)
+        sk = T.stack_skills([T.skills_from_snapshot(snaps[k], i, CFG) for i in range(len(seeds[k]))],
+                            capacity=T.Capacity(P.node_slots(parts, cap), *cap[1:]))
+        agent = T.TaskAgent(CFG, cap.options)
+        st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
+        st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
+        alone[k] = T.records_to_arrays(st.record)
+    return items, cap, alone, seeds
+
+
+def _check(tmp_path, alone, seeds):
+    for k, (lengths, tasks, solved) in alone.items():
+        got = P.collect(CFG, k, seeds[k], tmp_path / k)
+        assert T.load_task_results(tmp_path / k).tasks.shape == tasks.shape and not list((tmp_path / k).glob("lane_*"))
+        np.testing.assert_array_equal(got.steps_per_episode, lengths)
+        np.testing.assert_array_equal(got.tasks, tasks)
+        np.testing.assert_array_equal(got.solved, solved)
+        assert got.timings["lane_steps"] >= CFG.n_episodes * len(got.seeds)
+
+
+def test_the_pool_gives_each_setting_what_it_gives_alone(tmp_path):
+    from imrl_jax.agents import flat as F
+
+    items, cap, alone, seeds = _settings(tmp_path)
+    assert cap.options == 9  # the settings' own capacities differ (9 and 5): the pool holds both
+    fcfg = F.FlatConfig(n_episodes=3, chunk_steps=300, env=CFG.env)
+    flat = {"kind": "flat", "label": "flat", "seeds": [0, 1], "folder": str(tmp_path / "flat")}
+    queue = P.WorkQueue.create(tmp_path, [*items[:2], flat, *items[2:]], cap)
+    written = P.run_pool(CFG, queue, batch=2, progress=False, flat_config=fcfg)
+    assert sorted(written) == sorted([str(tmp_path / "flat"), *(str(tmp_path / it["label"] / f"lane_{it['index']}.npz")
+                                                                for it in items)])
+    _check(tmp_path, alone, seeds)
+    ref = F.run_flat(fcfg, [0, 1], progress=False)
+    np.testing.assert_array_equal(T.load_task_results(tmp_path / "flat").steps_per_episode, ref.steps_per_episode)
+    assert queue.claim() is None
+    with pytest.raises(ValueError, match="batch"):
+        P.run_pool(CFG, queue, batch=0)
+
+
+def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
+    items, cap, alone, seeds = _settings(tmp_path)
+    real, calls = T.TaskAgent.run_chunk, []
+
+    def dying(self, st, consts, **kw):  # the 6th chunk never returns, as if the process were killed
+        calls.append(1)
+        if len(calls) == 6:
+            raise KeyboardInterrupt
+        return real(self, st, consts, **kw)
+
+    monkeypatch.setattr(T.TaskAgent, "run_chunk", dying)
+    ckpt = tmp_path / "pool_first.pkl"
+    with pytest.raises(KeyboardInterrupt):
+        P.run_pool(CFG, P.WorkQueue.create(tmp_path, items, cap), batch=2, progress=False, checkpoint=ckpt,
+                   checkpoint_every_s=0.0)
+    monkeypatch.setattr(T.TaskAgent, "run_chunk", real)
+    (tmp_path / "other").mkdir()
+    for suffix in (".pkl", ".json"):
+        (tmp_path / "other" / f"pool_copy{suffix}").write_bytes(ckpt.with_suffix(suffix).read_bytes())
+    resume, held = P.resume_items(tmp_path)
+    assert resume == [{"kind": "resume", "file": str(ckpt)}] and held
+    assert list(tmp_path.glob("*/lane_*.npz"))  # lanes finished before the interruption are kept
+    rest = [it for k in ("a", "b") for it in P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k)
+            if (k, it["index"]) not in held]
+    assert len(rest) + len(held) < len(items)
+    queue = P.WorkQueue.create(tmp_path, [*resume, *rest], cap)
+    P.run_pool(CFG, queue, batch=2, progress=False, checkpoint=tmp_path / "pool_second.pkl")
+    _check(tmp_path, alone, seeds)
+    assert not list(tmp_path.glob("pool_*.pkl"))  # the checkpoints are gone once their settings are written
+    # a pool of another config refuses the checkpoint
+    other, _ = P.resume_items(tmp_path / "other")
+    with pytest.raises(ValueError, match="another run"):
+        P.run_pool(dataclasses.replace(CFG, n_episodes=5), P.WorkQueue.create(tmp_path / "other", other, cap),
+                   progress=False)
+
+
+def test_the_queue_hands_out_each_item_once_and_resume_items_only_when_asked(tmp_path):
+    cap = T.Capacity(64, 9, 4, 8)
+    items = [{"kind": "resume", "file": "x.pkl"}, {"kind": "setting", "label": "a"}, {"kind": "flat", "label": "f"}]
+    one, two = P.WorkQueue.create(tmp_path, items, cap), P.WorkQueue(tmp_path)
+    assert two.capacity == cap
+    assert one.claim(resume_ok=False)["label"] == "a"
+    assert two.claim()["kind"] == "resume"
+    assert one.claim()["label"] == "f"
+    assert one.claim() is None and two.claim() is None
