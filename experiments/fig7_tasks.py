@@ -5,7 +5,7 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
     python experiments/fig7_tasks.py --quick                  # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
     python experiments/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
 
-The settings of the last whole Figure 7 (docs/tasks.md, sessions 9 to 13): discount 0.999 for every learner of the task
+The settings of the last whole Figure 7 (docs/tasks.md, sessions 9 to 14): discount 0.999 for every learner of the task
 phase and the skills, and after a timeout a fresh task from rest in its start floor:
 
     python experiments/fig7_tasks.py --dev-set options.gamma=0.999 --task-set options.gamma=0.999 \
@@ -15,8 +15,11 @@ phase and the skills, and after a timeout a fresh task from rest in its start fl
 Development snapshots come from imrl_jax.agents.development.run_or_load (cached under --runs); each task-phase run
 is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
 --out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
-from there. On a CPU the settings run side by side, one process per core, queueing for the cores longest first
-(--processes; with --batch setting); a setting whose lanes start from the same skills as another's is run once.
+from there. On a CPU the lanes of every setting run through one batch of --pool-batch lanes per core (--batch
+pool, the default: a finished lane's slot goes to the next lane of the queue, imrl_jax.agents.lane_pool; finished
+lanes are kept in --out/<setting>/lane_<k>.npz and the pools' state in --out/pool_*.pkl); with --batch setting the
+settings run side by side, one process per core, queueing for the cores longest first (--processes). A setting
+whose lanes start from the same skills as another's is run once.
 Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured
 numbers.
 """
@@ -276,19 +279,20 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     print(f"lane pool: {len(items)} items over {processes} processes, batch {batch}, capacity {tuple(cap)}"
           + (f", {len(resume)} pool checkpoints resumed" if resume else ""), flush=True)
     LP.WorkQueue.create(out, items, cap)
-    cache = tempfile.mkdtemp(prefix="imrl-jax-fig7-cache-")
-    try:
-        kw = {"cache_dir": cache}
-        if processes > 1:
-            map_on_cores(LP.pool_worker, [((str(out), tcfg, fcfg, batch), kw)] * processes,
+    if processes > 1:
+        cache = tempfile.mkdtemp(prefix="imrl-jax-fig7-cache-")
+        try:
+            map_on_cores(LP.pool_worker, [((str(out), tcfg, fcfg, batch), {"cache_dir": cache})] * processes,
                          cores=cpu_cores()[:processes])
-        else:
-            LP.pool_worker(str(out), tcfg, fcfg, batch, **kw)
-    finally:
-        shutil.rmtree(cache, ignore_errors=True)
+        finally:
+            shutil.rmtree(cache, ignore_errors=True)
+    else:
+        LP.pool_worker(str(out), tcfg, fcfg, batch)
     for lab, _ in settings:
         if not results_io.is_finished(out / lab):
             LP.collect(tcfg, lab, seeds, out / lab)
+    for name in (LP.WorkQueue.FILE, LP.WorkQueue.LOCK):  # the queue is empty once the workers are done
+        (out / name).unlink(missing_ok=True)
 
 
 def bench(steps: int, runs: str) -> None:
