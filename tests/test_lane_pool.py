@@ -134,8 +134,7 @@ def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
                    checkpoint_every_s=0.0)
     monkeypatch.setattr(T.TaskAgent, "run_chunk", real)
     (tmp_path / "other").mkdir()
-    for suffix in (".pkl", ".json"):
-        (tmp_path / "other" / f"pool_copy{suffix}").write_bytes(ckpt.with_suffix(suffix).read_bytes())
+    (tmp_path / "other" / "pool_copy.pkl").write_bytes(ckpt.read_bytes())
     resume, held = P.resume_items(tmp_path)
     assert resume == [{"kind": "resume", "file": str(ckpt)}] and held
     assert list(tmp_path.glob("*/lane_*.npz"))  # lanes finished before the interruption are kept

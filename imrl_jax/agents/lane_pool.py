@@ -22,7 +22,6 @@ import contextlib
 import dataclasses
 import fcntl
 import functools
-import json
 import os
 import time
 import uuid
@@ -184,8 +183,6 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
     def write_ckpt() -> None:
         results_io.write_checkpoint(ckpt, {"signature": signature, "lanes": [
             (ln.item, ln.steps, ln.core_s, ln.state) for ln in [*slots, *pending]]})
-        results_io.write_json(ckpt.with_suffix(".json"), {"lanes": [[ln.item["label"], ln.item["index"]]
-                                                                    for ln in [*slots, *pending]]})
 
     def finish(ln: _Lane) -> None:
         lengths, tasks_, solved = T.records_to_arrays(ln.state.record)
@@ -234,7 +231,6 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
                         carry = None
                     write_ckpt()
                 Path(item["file"]).unlink(missing_ok=True)
-                Path(item["file"]).with_suffix(".json").unlink(missing_ok=True)
             else:
                 if carry is not None:
                     to_host(carry)
@@ -276,7 +272,6 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
             saved = time.perf_counter()
     if ckpt is not None:
         ckpt.unlink(missing_ok=True)
-        ckpt.with_suffix(".json").unlink(missing_ok=True)
     return written
 
 
@@ -295,11 +290,10 @@ def pool_worker(queue_folder: str, config: T.TaskConfig, flat_config=None, batch
 
 def resume_items(folder: str | Path) -> tuple[list[dict], set[tuple[str, int]]]:
     """The pool checkpoints an interrupted run left in `folder`, as queue items, and the lanes (label, index) they
-    hold."""
+    hold (read from the checkpoints themselves: written atomically, they are what a worker will resume)."""
     items, held = [], set()
-    for side in sorted(Path(folder).glob("pool_*.json")):
-        if side.name == WorkQueue.FILE or not side.with_suffix(".pkl").exists():
-            continue
-        items.append({"kind": "resume", "file": str(side.with_suffix(".pkl"))})
-        held |= {(lab, int(i)) for lab, i in json.loads(side.read_text())["lanes"]}
+    for path in sorted(Path(folder).glob("pool_*.pkl")):
+        ck = results_io.read_checkpoint(path)
+        items.append({"kind": "resume", "file": str(path)})
+        held |= {(item["label"], int(item["index"])) for item, *_ in ck["lanes"]}
     return items, held
