@@ -141,6 +141,8 @@ def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     rest = [it for k in ("a", "b") for it in P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k)
             if (k, it["index"]) not in held]
     assert len(rest) + len(held) < len(items)
+    with pytest.raises(FileNotFoundError, match="no results"):
+        P.collect(CFG, "a", seeds["a"], tmp_path / "a")
     queue = P.WorkQueue.create(tmp_path, [*resume, *rest], cap)
     P.run_pool(CFG, queue, batch=2, progress=False, checkpoint=tmp_path / "pool_second.pkl")
     _check(tmp_path, alone, seeds)

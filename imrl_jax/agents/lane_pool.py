@@ -2,18 +2,18 @@
 
 `run_tasks_batch` runs one setting's lanes together until the slowest is done; as lanes finish the batch shrinks,
 and a step of few lanes costs far more per lane (in the whole Figure 7 of session 13, 7.4 µs per lane-step with
-one lane left against 2.5 with ten). The pool keeps its batch full instead: when a lane has its episodes, the next
-lane waiting takes its slot, from the same setting or the next one claimed from a `WorkQueue` that several
-processes share. A lane's numbers do not depend on the batch it runs in, nor on its batch's capacities
-(`tasks.Capacity`; tested), so each setting's results are those of `run_tasks_batch` on its own, bit for bit,
-when every lane holds the same option capacity.
+one lane left against 2.5 with ten). The pool keeps its batch full instead: every lane of every setting is an item
+of a `WorkQueue` that the worker processes share, and when a lane has its episodes the next item takes its slot.
+A lane's numbers do not depend on the batch it runs in nor on the batch's capacities (`tasks.Capacity`; tested),
+so each setting's results are those of `run_tasks_batch` on its own, bit for bit.
 
-    queue = WorkQueue.create(folder, items, capacity)      # the parent: the settings, longest first
+    queue = WorkQueue.create(folder, [*lane_items(label, snapshot, seeds, folder / label), ...], capacity)
     run_pool(config, queue, batch=10, checkpoint=...)      # each worker process (`pool_worker`)
+    collect(config, label, seeds, folder / label)          # the parent, once the workers are done
 
-A finished setting is written to its folder at once (`TaskResults.save`). With `checkpoint`, the pool's whole state
-(the lanes in the batch and those waiting, with their settings) is written there every `checkpoint_every_s`; the
-next run's queue hands that file to a worker (a "resume" item) and its lanes go on from where they were.
+A finished lane is written at once (`<setting folder>/lane_<k>.npz`). With `checkpoint`, the lanes a worker holds
+are written there every `checkpoint_every_s`; the next run queues that file first (`resume_items`, a "resume" item)
+and the worker that draws it takes its lanes over.
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ class _Lane:
 
 class WorkQueue:
     """Items shared by the worker processes through a JSON file in `folder`, claimed under an exclusive lock
-    (`fcntl.flock`). An item is a dict with "kind": "setting" (label, snapshot, seeds, folder), "flat" (label,
-    seeds, folder, checkpoint) or "resume" (file: a pool checkpoint of an interrupted run)."""
+    (`fcntl.flock`). An item is a dict with "kind": "lane" (`lane_items`), "flat" (label, seeds, folder,
+    checkpoint) or "resume" (file: a pool checkpoint of an interrupted run)."""
 
     FILE, LOCK = "pool_queue.json", "pool_queue.lock"
 
@@ -124,6 +124,9 @@ def _lane_file(folder: str | Path, index: int) -> Path:
 
 def collect(config: T.TaskConfig, label: str, seeds: Sequence[int], folder: str | Path) -> T.TaskResults:
     """A setting's results from the lane files the pool wrote into `folder`, saved there as `TaskResults`."""
+    missing = [k for k in range(len(seeds)) if not _lane_file(folder, k).exists()]
+    if missing:
+        raise FileNotFoundError(f"{label}: lanes {missing} have no results in {folder} yet (run the pool again)")
     rows = [results_io.read_npz(_lane_file(folder, k)) for k in range(len(seeds))]
     lane_steps, core_s = int(sum(int(r["steps"]) for r in rows)), float(sum(float(r["core_s"]) for r in rows))
     res = T.TaskResults(config=config, seeds=[int(s) for s in seeds], label=label,
@@ -161,7 +164,8 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
     snapshots: dict[str, dict] = {}
 
     def parts_of(item: dict) -> tuple:
-        if item["snapshot"] not in snapshots:
+        if item["snapshot"] not in snapshots:  # lanes come a setting at a time: keep only the last snapshot read
+            snapshots.clear()
             snapshots[item["snapshot"]] = T.read_snapshot(item["snapshot"])
         return T.skills_from_snapshot(snapshots[item["snapshot"]], int(item["index"]), config, item["snapshot"])
 
