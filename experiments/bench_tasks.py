@@ -1,6 +1,7 @@
 """Where a step of the task-phase skill agent goes (issue TASKS, Figure 7's speed): prints its figures.
 
     .venv/bin/python experiments/bench_tasks.py [--snapshot PATH] [--lanes 1 3 10 20] [--steps 20000] [--shortcuts]
+        [--option-slots 15]
 
 Run it pinned to one core (`taskset -c 0 ...`), as Figure 7's processes run. With the settings of the last whole
 Figure 7 (discount 0.999 for every task-phase learner, a fresh start after a timeout; docs/tasks.md, sessions 9 to
@@ -44,6 +45,9 @@ def parse():
     ap.add_argument("--steps", type=int, default=20_000, help="steps per timed call")
     ap.add_argument("--warmup-chunks", type=int, default=3, help="chunks run before the timed one")
     ap.add_argument("--shortcuts", action="store_true", help="also measure the two nearest-search shortcuts")
+    ap.add_argument("--option-slots", type=int, default=0,
+                    help="option capacity of the batch (0: what the lanes use; the lane pool gives every batch the "
+                         "whole Figure 7's, 15)")
     return ap.parse_args()
 
 
@@ -60,11 +64,13 @@ def load_snapshot(args) -> tuple[dict, str]:
     return fig7.synthetic_snapshot(), "synthetic (400 nodes, 8 skills)"
 
 
-def setup(snap: dict, lanes: int, steps: int):
+def setup(snap: dict, lanes: int, steps: int, option_slots: int = 0):
     cfg = T.TaskConfig(n_episodes=1_000_000, chunk_steps=steps, max_total_steps=steps, timeout_reset=True,
                        qlearning=QLearningConfig(gamma=0.999), options=OptionConfig(gamma=0.999))
     n_dev = int(snap["option_w"].shape[0])
-    skills = T.stack_skills([T.skills_from_snapshot(snap, i % n_dev, cfg) for i in range(lanes)])
+    parts = [T.skills_from_snapshot(snap, i % n_dev, cfg) for i in range(lanes)]
+    cap = T.skills_capacity(parts)
+    skills = T.stack_skills(parts, capacity=cap._replace(options=max(cap.options, option_slots)))
     agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]))
     st = jax.vmap(agent.init)(jax.random.split(jax.random.PRNGKey(0), lanes), skills)
     return agent, skills, st
@@ -81,9 +87,9 @@ def best_of(f, repeats: int = 3) -> float:
 
 
 def whole_chunk(snap, args) -> None:
-    print("1. the whole chunk (compile excluded):")
+    print(f"1. the whole chunk (compile excluded){f', {args.option_slots} option slots' if args.option_slots else ''}:")
     for lanes in args.lanes:
-        agent, skills, st = setup(snap, lanes, args.steps)
+        agent, skills, st = setup(snap, lanes, args.steps, args.option_slots)
         st = jax.tree.map(jnp.copy, st)  # a buffer per leaf: the chunks donate their input, as in run_lanes
         for _ in range(args.warmup_chunks):  # past the first episodes, where every lane chooses often
             st = agent.run_chunk(st, skills, donate=True)
