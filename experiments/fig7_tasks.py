@@ -271,6 +271,7 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     parts = [T.skills_from_snapshot(T.read_snapshot(snap), i, tcfg, str(snap)) for _, snap in settings
              for i in range(len(seeds))]
     cap = T.skills_capacity(parts, tcfg.n_valleys) if parts else T.Capacity(1, 1, 1, 2)
+    del parts  # every lane's skills: not to be held while the workers run
     resume, held = LP.resume_items(out)
     items = ([{"kind": "flat", "label": "flat", "seeds": seeds, "folder": str(out / "flat"),
                "checkpoint": str(out / "checkpoint_flat.pkl")}] if flat else [])

@@ -529,9 +529,6 @@ class Capacity(NamedTuple):
     clusters: int
     k: int
 
-    def union(self, other: Capacity) -> Capacity:
-        return Capacity(*(max(a, b) for a, b in zip(self, other, strict=True)))
-
 
 def skills_capacity(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys: int = 2) -> Capacity:
     """The smallest `Capacity` that holds every lane of `parts` (nodes and skills are filled from index 0 by
