@@ -204,15 +204,20 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
         for k, ln in enumerate(slots):
             ln.state = _row(host, k)
 
+    def detach() -> None:
+        """The batch is about to change (or wait): its lanes' states to the host, to be stacked anew."""
+        nonlocal carry
+        if carry is not None:
+            to_host(carry)
+            carry = None
+
     carry = consts = None
     total_steps = 0
     while True:
         # Fill the free slots: waiting lanes first, then the next item of the queue.
         while len(slots) < batch:
             if pending:
-                if carry is not None:  # the batch changes: its lanes' states to the host first
-                    to_host(carry)
-                    carry = None
+                detach()
                 slots.append(pending.popleft())
                 continue
             item = queue.claim(resume_ok=True)
@@ -221,24 +226,18 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
             if item["kind"] == "flat":
                 from imrl_jax.agents.flat import run_flat
 
-                if carry is not None:  # the batch waits on the host meanwhile
-                    to_host(carry)
-                    carry = None
+                detach()  # the batch waits on the host meanwhile
                 r = run_flat(flat_config, item["seeds"], progress=progress, checkpoint=item.get("checkpoint"))
                 r.save(item["folder"])
                 written.append(str(item["folder"]))
             elif item["kind"] == "resume":
                 resume(Path(item["file"]))
                 if ckpt is not None:  # its lanes are in this pool's checkpoint before the file goes
-                    if carry is not None:
-                        to_host(carry)
-                        carry = None
+                    detach()
                     write_ckpt()
                 Path(item["file"]).unlink(missing_ok=True)
             else:
-                if carry is not None:
-                    to_host(carry)
-                    carry = None
+                detach()
                 slots.append(start(item))
         if not slots:
             break
@@ -263,8 +262,7 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
                   f"episodes {counts.min()}..{counts.max()} of {n_ep}" + (f"  (compiled, {dt:.1f} s)" if new else ""),
                   flush=True)
         if done.any():
-            to_host(carry)
-            carry = None
+            detach()
             for ln, d in zip(slots, done, strict=True):
                 if d:
                     finish(ln)

@@ -533,12 +533,16 @@ class Capacity(NamedTuple):
 def skills_capacity(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys: int = 2) -> Capacity:
     """The smallest `Capacity` that holds every lane of `parts` (nodes and skills are filled from index 0 by
     `options.build`)."""
+    return _capacity_and_cuts(parts, n_valleys)[0]
+
+
+def _capacity_and_cuts(parts, n_valleys: int) -> tuple[Capacity, list[np.ndarray]]:
     env = MultiValley(n_valleys)
+    cuts = [cut_off_clusters(env, SimpleNamespace(**t)) for t, _, _ in parts]
     n_nodes = max(1, max(int(np.flatnonzero(t["node_valid"]).max(initial=-1)) + 1 for t, _, _ in parts))
     n_opts = max(1, max(int(np.flatnonzero(t["option_valid"]).max(initial=0)) + 1 for t, _, _ in parts))
-    n_clusters = max(1, max(len(cut_off_clusters(env, SimpleNamespace(**t))) for t, _, _ in parts))
     k = max(int(options.frozen_nodes(SimpleNamespace(**t)).k) for t, _, _ in parts)
-    return Capacity(n_nodes, n_opts, n_clusters, k)
+    return Capacity(n_nodes, n_opts, max(1, max(len(c) for c in cuts)), k), cuts
 
 
 def _fit(a: np.ndarray, n: int, fill) -> np.ndarray:
@@ -554,14 +558,13 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys
     """Stack lanes, trimming the node and option capacities to what some lane uses (a smaller nearest-node search
     and smaller value tables), or fitting them to `capacity` (at least `skills_capacity(parts)`; a ValueError
     names what does not fit)."""
-    need = skills_capacity(parts, n_valleys)
+    need, cuts = _capacity_and_cuts(parts, n_valleys)
     cap = need if capacity is None else Capacity(*capacity)
     short = [f for f, a, b in zip(Capacity._fields, cap, need, strict=True) if a < b]
     if short:
         raise ValueError(f"capacity {tuple(cap)} is too small for these skills (need {tuple(need)}): {short}")
-    env = MultiValley(n_valleys)
     tables, offs, ws, cut_off = [], [], [], np.zeros((len(parts), cap.clusters), bool)
-    for i, (t, off, w) in enumerate(parts):
+    for i, ((t, off, w), c) in enumerate(zip(parts, cuts, strict=True)):
         tables.append(SkillTable(
             nodes=jnp.asarray(_fit(t["nodes"], cap.nodes, 0.0), jnp.float32),
             node_cluster=jnp.asarray(_fit(t["node_cluster"], cap.nodes, -1), jnp.int32),
@@ -572,7 +575,6 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys
         ))
         offs.append(jnp.asarray(_fit(off, cap.options, 0.0), jnp.float32))
         ws.append(jnp.asarray(_fit(w, cap.options, 0.0), jnp.float32))
-        c = cut_off_clusters(env, SimpleNamespace(**t))
         cut_off[i, : len(c)] = c
     nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, cap.k) for tb in tables])
     return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws),
