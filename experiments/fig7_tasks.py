@@ -268,16 +268,27 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
 
     from imrl_jax.agents import lane_pool as LP
 
-    parts = [T.skills_from_snapshot(T.read_snapshot(snap), i, tcfg, str(snap)) for _, snap in settings
-             for i in range(len(seeds))]
-    cap = T.skills_capacity(parts, tcfg.n_valleys) if parts else T.Capacity(1, 1, 1, 2)
-    del parts  # every lane's skills: not to be held while the workers run
+    groups: dict[str, list[str]] = {}  # per setting, its lanes' groups (`lane_pool.lane_group`)
+    parts_of_group: dict[str, list] = {}
+    for lab, snap in settings:
+        snapshot = T.read_snapshot(snap)
+        for i in range(len(seeds)):
+            part = T.skills_from_snapshot(snapshot, i, tcfg, str(snap))
+            g = LP.lane_group(part, tcfg.n_valleys)
+            groups.setdefault(lab, []).append(g)
+            parts_of_group.setdefault(g, []).append(part)
+    # Each group's option and cluster capacities are those of its own lanes.
+    cap = {g: T.skills_capacity(p, tcfg.n_valleys) for g, p in parts_of_group.items()} or {"": T.Capacity(1, 1, 1, 2)}
+    del parts_of_group  # every lane's skills: not to be held while the workers run
     resume, held = LP.resume_items(out)
     items = ([{"kind": "flat", "label": "flat", "seeds": seeds, "folder": str(out / "flat"),
                "checkpoint": str(out / "checkpoint_flat.pkl")}] if flat else [])
-    items = resume + items + [it for lab, snap in settings for it in LP.lane_items(lab, snap, seeds, out / lab)
+    items = resume + items + [it for lab, snap in settings
+                              for it in LP.lane_items(lab, snap, seeds, out / lab, groups[lab])
                               if (lab, it["index"]) not in held]
-    print(f"lane pool: {len(items)} items over {processes} processes, batch {batch}, capacity {tuple(cap)}"
+    print(f"lane pool: {len(items)} items over {processes} processes, batch {batch}, capacities "
+          + ", ".join(f"{g} ({sum(x == g for v in groups.values() for x in v)} lanes) {tuple(c)}"
+                      for g, c in cap.items())
           + (f", {len(resume)} pool checkpoints resumed" if resume else ""), flush=True)
     LP.WorkQueue.create(out, items, cap)
     if processes > 1:

@@ -163,3 +163,50 @@ def test_the_queue_hands_out_each_item_once_and_resume_items_only_when_asked(tmp
     assert two.claim()["kind"] == "resume"
     assert one.claim()["label"] == "f"
     assert one.claim() is None and two.claim() is None
+
+
+def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, monkeypatch):
+    # Settings whose lanes have 8, 2 and 0 skills: the last two (fewer skills than the 4 valleys) form the FEW
+    # group. A batch never mixes groups, the FEW batches run with their own (smaller) option capacity, and every
+    # setting still gives what it gives alone.
+    snaps = {"many": handmade_snapshot(2, n_options=12), "two": handmade_snapshot(2, n_options=6, skills=ADJACENT[:2]),
+             "none": handmade_snapshot(1, n_options=6, skills=[])}
+    seeds = {"many": [0, 1], "two": [2, 3], "none": [4]}
+    parts, items, caps, alone = {}, [], {}, {}
+    for k, snap in snaps.items():
+        R.write_npz(tmp_path / f"{k}.npz", snap)
+        parts[k] = [T.skills_from_snapshot(snap, i, CFG) for i in range(len(seeds[k]))]
+        groups = [P.lane_group(p) for p in parts[k]]
+        items += P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k, groups)
+        sk = T.stack_skills(parts[k])  # alone, at its own capacity
+        agent = T.TaskAgent(CFG, int(sk.option_w.shape[1]))
+        st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
+        st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
+        alone[k] = T.records_to_arrays(st.record)
+    assert [it["group"] for it in items] == [P.MANY] * 2 + [P.FEW] * 3
+    for g in (P.MANY, P.FEW):
+        caps[g] = T.skills_capacity([p for k in snaps for p in parts[k] if P.lane_group(p) == g])
+    assert caps[P.FEW].options == 3 < caps[P.MANY].options  # exploration and two skills
+    with pytest.raises(ValueError, match="no capacity for the lane groups"):
+        P.WorkQueue.create(tmp_path / "bad", items, {P.MANY: caps[P.MANY]})
+
+    real, calls = T.TaskAgent.run_chunk, []
+
+    def spy(self, st, consts, **kw):
+        n_skills = np.asarray(consts.table.option_valid)[:, 1:].sum(axis=1)
+        calls.append((self.n_options, tuple(n_skills < 4)))
+        return real(self, st, consts, **kw)
+
+    monkeypatch.setattr(T.TaskAgent, "run_chunk", spy)
+    queue = P.WorkQueue.create(tmp_path, items, caps)
+    assert queue.capacities == caps and queue.capacity.options == caps[P.MANY].options
+    P.run_pool(CFG, queue, batch=2, progress=False)
+    assert {few for _, few in calls} >= {(True, True), (False, False)}
+    for options, few in calls:
+        assert len(set(few)) == 1  # one group per batch
+        assert options == caps[P.FEW if few[0] else P.MANY].options
+    for k, (lengths, tasks, solved) in alone.items():
+        got = P.collect(CFG, k, seeds[k], tmp_path / k)
+        np.testing.assert_array_equal(got.steps_per_episode, lengths)
+        np.testing.assert_array_equal(got.tasks, tasks)
+        np.testing.assert_array_equal(got.solved, solved)

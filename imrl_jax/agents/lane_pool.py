@@ -14,6 +14,11 @@ so each setting's results are those of `run_tasks_batch` on its own, bit for bit
 A finished lane is written at once (`<setting folder>/lane_<k>.npz`). With `checkpoint`, the lanes a worker holds
 are written there every `checkpoint_every_s`; the next run queues that file first (`resume_items`, a "resume" item)
 and the worker that draws it takes its lanes over.
+
+Lanes come in groups (`lane_group`): a lane with fewer skills than valleys chooses a primitive action on most steps,
+so its top level works on every step, and a batch pays that for all its lanes. A batch therefore holds lanes of one
+group only (it shrinks rather than take a lane of another), and each group has its own capacities (the queue's
+`capacities`): lanes with few skills run with few option slots (docs/tasks.md, session 15).
 """
 
 from __future__ import annotations
@@ -38,9 +43,10 @@ from imrl_jax.agents import tasks as T
 from imrl_jax.analysis import results as results_io
 
 NODE_BUCKET = 64  # node slots are padded to a multiple of this: fewer shapes to compile as the batch changes
+FEW, MANY = "few", "many"  # lane groups (`lane_group`)
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False)  # compared by identity (`pending.remove`)
 class _Lane:
     item: dict  # its queue item: label, snapshot, seed, index (its row in the setting's results), folder
     parts: tuple  # (table, offsets, values) of its development seed, host arrays
@@ -52,7 +58,8 @@ class _Lane:
 class WorkQueue:
     """Items shared by the worker processes through a JSON file in `folder`, claimed under an exclusive lock
     (`fcntl.flock`). An item is a dict with "kind": "lane" (`lane_items`), "flat" (label, seeds, folder,
-    checkpoint) or "resume" (file: a pool checkpoint of an interrupted run)."""
+    checkpoint) or "resume" (file: a pool checkpoint of an interrupted run). `capacity` is one `tasks.Capacity`
+    for every lane or a dict of them per lane group ("" for lanes without one)."""
 
     FILE, LOCK = "pool_queue.json", "pool_queue.lock"
 
@@ -60,11 +67,17 @@ class WorkQueue:
         self.folder = Path(folder)
 
     @classmethod
-    def create(cls, folder: str | Path, items: Sequence[dict], capacity: T.Capacity) -> WorkQueue:
+    def create(cls, folder: str | Path, items: Sequence[dict], capacity: T.Capacity | dict[str, T.Capacity]
+               ) -> WorkQueue:
+        caps = dict(capacity) if isinstance(capacity, dict) else {"": capacity}
+        missing = sorted({it.get("group", "") for it in items if it["kind"] == "lane"} - set(caps))
+        if missing:
+            raise ValueError(f"no capacity for the lane groups {missing} (capacities given for {sorted(caps)})")
         q = cls(folder)
         q.folder.mkdir(parents=True, exist_ok=True)
         with q._locked():
-            results_io.write_json(q.folder / cls.FILE, {"capacity": list(capacity), "items": list(items)})
+            results_io.write_json(q.folder / cls.FILE, {"capacities": {g: list(c) for g, c in caps.items()},
+                                                        "items": list(items)})
         return q
 
     @contextlib.contextmanager
@@ -77,15 +90,25 @@ class WorkQueue:
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
     @property
-    def capacity(self) -> T.Capacity:
-        return T.Capacity(*results_io.read_json(self.folder / self.FILE)["capacity"])
+    def capacities(self) -> dict[str, T.Capacity]:
+        """The capacities of each lane group."""
+        data = results_io.read_json(self.folder / self.FILE)
+        return {g: T.Capacity(*c) for g, c in data["capacities"].items()}
 
-    def claim(self, resume_ok: bool = True) -> dict | None:
-        """The first item left (skipping "resume" items unless `resume_ok`), removed from the queue; None if none."""
+    @property
+    def capacity(self) -> T.Capacity:
+        """The capacity of every lane (that of the only group; the largest of each part with several)."""
+        caps = list(self.capacities.values())
+        return T.Capacity(*(max(c[i] for c in caps) for i in range(len(caps[0]))))
+
+    def claim(self, resume_ok: bool = True, group: str | None = None) -> dict | None:
+        """The first item left (skipping "resume" items unless `resume_ok`, and lanes of another group than
+        `group` when it is given), removed from the queue; None if none."""
         with self._locked():
             data = results_io.read_json(self.folder / self.FILE)
             for i, item in enumerate(data["items"]):
-                if resume_ok or item["kind"] != "resume":
+                other = group is not None and item["kind"] == "lane" and item.get("group", "") != group
+                if (resume_ok or item["kind"] != "resume") and not other:
                     del data["items"][i]
                     results_io.write_json(self.folder / self.FILE, data)
                     return item
@@ -106,16 +129,29 @@ def _row(tree, i: int):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-def _signature(config, cap: T.Capacity) -> dict:
+def _signature(config, caps: dict[str, T.Capacity]) -> dict:
     return T.run_signature(config, layout="action_last", variates=T.variate_block(config.chunk_steps),
-                           choice_draw="u2", capacity=list(cap), pool=True)
+                           choice_draw="u2", capacities={g: list(c) for g, c in sorted(caps.items())}, pool=True)
 
 
-def lane_items(label: str, snapshot: str | Path, seeds: Sequence[int], folder: str | Path) -> list[dict]:
+def lane_group(parts: tuple, n_valleys: int = 2) -> str:
+    """FEW for a lane with fewer skills than the domain has valleys (some valley has none: there the top level
+    chooses a primitive action on every step), else MANY. parts: `tasks.skills_from_snapshot` of the lane."""
+    table = parts[0]
+    n_skills = int(np.count_nonzero(np.asarray(table["option_valid"])[1:]))  # slot 0 is exploration
+    return FEW if n_skills < n_valleys**2 else MANY
+
+
+def lane_items(label: str, snapshot: str | Path, seeds: Sequence[int], folder: str | Path,
+               groups: Sequence[str] | None = None) -> list[dict]:
     """Queue items for the lanes of one setting (lane k: development seed k, RNG seed seeds[k]) whose results are
-    not in `folder` yet."""
+    not in `folder` yet; groups[k]: lane k's group (`lane_group`; default "")."""
+    groups = list(groups) if groups is not None else [""] * len(seeds)
+    if len(groups) != len(seeds):
+        raise ValueError(f"{label}: {len(groups)} groups for {len(seeds)} seeds")
     return [{"kind": "lane", "label": label, "snapshot": str(snapshot), "seed": int(s), "index": k,
-             "folder": str(folder)} for k, s in enumerate(seeds) if not _lane_file(folder, k).exists()]
+             "folder": str(folder), "group": str(g)} for k, (s, g) in enumerate(zip(seeds, groups, strict=True))
+            if not _lane_file(folder, k).exists()]
 
 
 def _lane_file(folder: str | Path, index: int) -> Path:
@@ -146,15 +182,27 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
              label: str = "pool") -> list[str]:
     """Claim items from `queue` and run them until it is empty: lanes through a batch of `batch` (a finished lane
     is written to its setting's folder as lane_<index>.npz; `collect` makes the setting's results of them), the
-    flat agent (with `flat_config`) on its own when claimed. Returns the files and folders written."""
+    flat agent (with `flat_config`) on its own when claimed. A batch holds lanes of one group, with that group's
+    capacities; when the queue has no more lanes of its group it shrinks, and once empty it takes the next lane
+    of any group. Returns the files and folders written."""
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
-    cap = queue.capacity
-    agent = T.TaskAgent(config, cap.options)
-    init = jax.jit(jax.vmap(agent.init))
-    chunk = functools.partial(agent.run_chunk, donate=True)
+    caps = queue.capacities
+    agents: dict[int, tuple] = {}  # option capacity -> (agent, jitted init, chunk)
+
+    def agent_for(cap: T.Capacity) -> tuple:
+        if cap.options not in agents:
+            agent = T.TaskAgent(config, cap.options)
+            agents[cap.options] = (agent, jax.jit(jax.vmap(agent.init)),
+                                   functools.partial(agent.run_chunk, donate=True))
+        return agents[cap.options]
+
+    def group_of(ln_or_item) -> str:
+        item = ln_or_item.item if isinstance(ln_or_item, _Lane) else ln_or_item
+        return item.get("group", "")
+
     n_ep, cap_steps = config.n_episodes, T.step_cap(config)
-    signature = _signature(config, cap)
+    signature = _signature(config, caps)
     ckpt = Path(checkpoint) if checkpoint is not None else None
     pending: deque[_Lane] = deque()  # lanes of a resumed pool that wait for a slot
     slots: list[_Lane] = []
@@ -171,8 +219,9 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
 
     def start(item: dict) -> _Lane:
         ln = _Lane(item, parts_of(item))
+        cap = caps[group_of(item)]
         sk = T.stack_skills([ln.parts], config.n_valleys, T.Capacity(node_slots([ln.parts], cap), *cap[1:]))
-        ln.state = _row(_host(init(jax.random.PRNGKey(int(item["seed"]))[None], sk)), 0)
+        ln.state = _row(_host(agent_for(cap)[1](jax.random.PRNGKey(int(item["seed"]))[None], sk)), 0)
         return ln
 
     def resume(path: Path) -> None:
@@ -214,13 +263,16 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
     carry = consts = None
     total_steps = 0
     while True:
-        # Fill the free slots: waiting lanes first, then the next item of the queue.
+        # Fill the free slots: waiting lanes first, then the next item of the queue, of the batch's group.
         while len(slots) < batch:
-            if pending:
+            group = group_of(slots[0]) if slots else None
+            waiting = next((ln for ln in pending if group is None or group_of(ln) == group), None)
+            if waiting is not None:
                 detach()
-                slots.append(pending.popleft())
+                pending.remove(waiting)
+                slots.append(waiting)
                 continue
-            item = queue.claim(resume_ok=True)
+            item = queue.claim(resume_ok=True, group=group)
             if item is None:
                 break
             if item["kind"] == "flat":
@@ -241,11 +293,13 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
                 slots.append(start(item))
         if not slots:
             break
+        cap = caps[group_of(slots[0])]
+        _, _, chunk = agent_for(cap)
         if carry is None:
             parts = [ln.parts for ln in slots]
             consts = T.stack_skills(parts, config.n_valleys, T.Capacity(node_slots(parts, cap), *cap[1:]))
             carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots])
-        shape = (len(slots), int(consts.nodes.valid.shape[1]))
+        shape = (len(slots), int(consts.nodes.valid.shape[1]), cap.options)
         tc = time.perf_counter()
         carry = chunk(carry, consts)
         counts = np.asarray(jax.device_get(carry.record.count))
@@ -259,6 +313,7 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
         done = (counts >= n_ep) | (np.array([ln.steps for ln in slots]) >= cap_steps)
         if progress and (done.any() or new or total_steps % (50 * config.chunk_steps) == 0):
             print(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}  node slots {shape[1]}  "
+                  f"option slots {shape[2]}  "
                   f"episodes {counts.min()}..{counts.max()} of {n_ep}" + (f"  (compiled, {dt:.1f} s)" if new else ""),
                   flush=True)
         if done.any():
