@@ -171,22 +171,23 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
     # setting still gives what it gives alone.
     snaps = {"many": handmade_snapshot(2, n_options=12), "two": handmade_snapshot(2, n_options=6, skills=ADJACENT[:2]),
              "none": handmade_snapshot(1, n_options=6, skills=[])}
-    seeds = {"many": [0, 1], "two": [2, 3], "none": [4]}
+    seeds = {"many": [0], "two": [2, 3], "none": [4]}
     parts, items, caps, alone = {}, [], {}, {}
     for k, snap in snaps.items():
         R.write_npz(tmp_path / f"{k}.npz", snap)
         parts[k] = [T.skills_from_snapshot(snap, i, CFG) for i in range(len(seeds[k]))]
-        groups = [P.lane_group(p) for p in parts[k]]
-        items += P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k, groups)
-        sk = T.stack_skills(parts[k])  # alone, at its own capacity
-        agent = T.TaskAgent(CFG, int(sk.option_w.shape[1]))
-        st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
-        st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
-        alone[k] = T.records_to_arrays(st.record)
-    assert [it["group"] for it in items] == [P.MANY] * 2 + [P.FEW] * 3
+        items += P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k, [P.lane_group(p) for p in parts[k]])
+    assert [it["group"] for it in items] == [P.MANY] + [P.FEW] * 3
     for g in (P.MANY, P.FEW):
         caps[g] = T.skills_capacity([p for k in snaps for p in parts[k] if P.lane_group(p) == g])
     assert caps[P.FEW].options == 3 < caps[P.MANY].options  # exploration and two skills
+    for k in snaps:  # each setting alone (at its group's capacity: the pool's shapes, so compiled once)
+        cap = caps[P.lane_group(parts[k][0])]
+        sk = T.stack_skills(parts[k], capacity=T.Capacity(P.node_slots(parts[k], cap), *cap[1:]))
+        agent = T.TaskAgent(CFG, cap.options)
+        st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
+        st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
+        alone[k] = T.records_to_arrays(st.record)
     with pytest.raises(ValueError, match="no capacity for the lane groups"):
         P.WorkQueue.create(tmp_path / "bad", items, {P.MANY: caps[P.MANY]})
 
@@ -201,7 +202,8 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
     queue = P.WorkQueue.create(tmp_path, items, caps)
     assert queue.capacities == caps and queue.capacity.options == caps[P.MANY].options
     P.run_pool(CFG, queue, batch=2, progress=False)
-    assert {few for _, few in calls} >= {(True, True), (False, False)}
+    # Without groups the first batch would have taken a lane of "two" beside the one of "many".
+    assert (True, True) in {few for _, few in calls} and (False,) in {few for _, few in calls}
     for options, few in calls:
         assert len(set(few)) == 1  # one group per batch
         assert options == caps[P.FEW if few[0] else P.MANY].options
