@@ -97,7 +97,7 @@ class WorkQueue:
 
     @property
     def capacity(self) -> T.Capacity:
-        """The capacity of every lane (that of the only group; the largest of each part with several)."""
+        """One capacity for every lane: the only group's, or with several groups the largest of each field."""
         caps = list(self.capacities.values())
         return T.Capacity(*(max(c[i] for c in caps) for i in range(len(caps[0]))))
 
