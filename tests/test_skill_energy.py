@@ -26,9 +26,8 @@ def test_cross_axis_energy_averages_the_other_axis_while_a_skill_runs_in_its_sou
     mod = _script()
     # skills: slots 1..8 are ADJACENT, slot 9 a diagonal pair (0 -> 3), which has no single axis
     snap = handmade_snapshot(1, skills=[*ADJACENT, (0, 3)])
-    table = jax.tree.map(np.asarray, T.skills_from_snapshot(snap, 0, SMALL)[0])
-    table = T.SkillTable(**{k: table[k] for k in ("nodes", "node_cluster", "node_valid", "option_src", "option_dst",
-                                                   "option_valid")})
+    # one lane's table as the script reads it (`main`: a row of the stacked skills)
+    table = jax.tree.map(lambda x: np.asarray(x[0]), T.stack_skills([T.skills_from_snapshot(snap, 0, SMALL)]).table)
     rng = np.random.default_rng(0)
     c0, c1 = ENV.centres_1d[0], ENV.centres_1d[1]
     g = ENV.default_params.gravity
