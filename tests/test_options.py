@@ -190,3 +190,84 @@ def test_frozen_search_gives_the_cluster_of_the_first_nearest_node():
     with pytest.raises(ValueError, match="2\\*\\*24"):
         opt.frozen_nodes(opt.SkillTable.empty(1 << 15, 2, 4).replace(
             node_cluster=jnp.full(1 << 15, 1000, jnp.int32)))
+
+
+def _ref_node(nodes, valid, s):
+    """Plain numpy: the first valid node at the smallest distance (float64)."""
+    d2 = np.where(valid, ((nodes.astype(np.float64) - s) ** 2).sum(1), np.inf)
+    return int(np.argmin(d2))
+
+
+def test_near_rows_hold_the_k_nearest_and_a_radius_within_which_they_contain_the_nearest():
+    """`near_rows` against brute force: each valid node's K nearest valid nodes (itself first), their keys and
+    r² = (0.49 · distance to the (K+1)-th)²; then `nearest_near` agrees with the full search and with numpy
+    wherever `near_inside` (states around the nodes, exact ties between nodes included)."""
+    rng = np.random.default_rng(5)
+    n, kk = 120, 8
+    nodes = rng.random((n, 4)).astype(np.float32)
+    nodes[40] = nodes[10]  # an exact tie between clusters
+    cluster = rng.integers(0, 6, n)
+    cluster[[10, 40]] = [4, 1]
+    valid = rng.random(n) < 0.85
+    valid[[10, 40]] = True
+    table = opt.SkillTable(nodes=jnp.asarray(nodes), node_cluster=jnp.asarray(np.where(valid, cluster, -1)),
+                           node_valid=jnp.asarray(valid), option_src=jnp.full(2, -1), option_dst=jnp.full(2, -1),
+                           option_valid=jnp.array([True, False]))
+    fn = opt.frozen_nodes(table, n_near=kk)
+    assert fn.n_near == kk and fn.near.shape == (n, 5 * kk + 1)
+    near = np.asarray(fn.near)
+    idx = np.flatnonzero(valid)
+    for a in idx:
+        d = np.sqrt(((nodes[idx].astype(np.float64) - nodes[a]) ** 2).sum(1))
+        order = idx[np.argsort(d, kind="stable")]
+        got = near[a, 4 * kk : 5 * kk]
+        assert np.array_equal(np.sort(got), np.sort(np.asarray(fn.key)[order[:kk]]))
+        assert np.allclose(near[a, :4 * kk].reshape(4, kk)[:, 0], nodes[a])
+        assert np.isclose(near[a, -1], (0.49 * np.sort(d)[kk]) ** 2, rtol=1e-6)
+    assert np.all(near[~valid, -1] == -1)  # rows of invalid nodes: never inside
+
+    inside_f = jax.jit(opt.near_inside)
+    local = jax.jit(opt.nearest_near)
+    full = jax.jit(opt.nearest_node_frozen)
+    n_inside = 0
+    for t in range(400):
+        a = int(rng.choice(idx))
+        s = (nodes[a] + rng.normal(0, 0.02 if t % 2 else 0.08, 4)).astype(np.float32)
+        if t == 0:
+            a, s = 40, nodes[10]  # the tie, seen from the second of the two nodes
+        row = opt.near_row(fn, jnp.int32(a))
+        c_full, i_full = full(fn, jnp.asarray(s))
+        assert int(i_full) == _ref_node(nodes, valid, s) and int(c_full) == int(cluster[int(i_full)])
+        if bool(inside_f(fn, row, jnp.asarray(s))):
+            n_inside += 1
+            c, i = local(fn, row, jnp.asarray(s))
+            assert (int(c), int(i)) == (int(c_full), int(i_full)), t
+    assert int(full(fn, jnp.asarray(nodes[10]))[1]) == 10  # the first of the tied nodes
+    assert 100 < n_inside < 400  # both sides of the radius were visited
+    nan = jnp.array([np.nan, 0.5, 0.5, 0.5], jnp.float32)
+    assert not bool(inside_f(fn, opt.near_row(fn, jnp.int32(idx[0])), nan))
+
+
+def test_near_rows_of_small_and_empty_tables():
+    """Fewer valid nodes than K: every valid node is a candidate and r² = inf (the local search is exact
+    everywhere); no valid node: never inside, and the full search gives (−1, 0)."""
+    rng = np.random.default_rng(6)
+    nodes = rng.random((10, 4)).astype(np.float32)
+    valid = np.arange(10) < 6
+    table = opt.SkillTable(nodes=jnp.asarray(nodes), node_cluster=jnp.asarray(np.where(valid, np.arange(10) % 3, -1)),
+                           node_valid=jnp.asarray(valid), option_src=jnp.full(2, -1), option_dst=jnp.full(2, -1),
+                           option_valid=jnp.array([True, False]))
+    fn = opt.frozen_nodes(table, n_near=8)
+    assert np.all(np.asarray(fn.near)[valid, -1] == np.inf)
+    for _ in range(50):
+        s = jnp.asarray(rng.random(4) * 3 - 1, jnp.float32)
+        row = opt.near_row(fn, jnp.int32(rng.integers(0, 6)))
+        assert bool(opt.near_inside(fn, row, s))
+        c, i = opt.nearest_near(fn, row, s)
+        assert int(i) == _ref_node(nodes, valid, np.asarray(s)) and (int(c), int(i)) == tuple(
+            int(v) for v in opt.nearest_node_frozen(fn, s))
+    empty = opt.frozen_nodes(opt.SkillTable.empty(16, 2, 4), n_near=8)
+    assert not bool(opt.near_inside(empty, opt.near_row(empty, jnp.int32(0)), jnp.zeros(4)))
+    assert tuple(int(v) for v in opt.nearest_node_frozen(empty, jnp.zeros(4))) == (-1, 0)
+    with pytest.raises(ValueError, match="n_near"):
+        opt.frozen_nodes(table, n_near=-1)

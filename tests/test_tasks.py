@@ -369,11 +369,13 @@ def test_vmap_gives_the_numbers_of_a_single_lane(two_lanes):
 
 @pytest.mark.parametrize("over, pairs", [([], ADJACENT), (["timeout_reset=true", "options.trace_lambda=0.9"], ADJACENT),
                                          ([], [])])
-def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs):
+def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, monkeypatch):
     # The chunk skips the top level and the protocol on steps where no lane of the batch needs them; stepping each
     # lane alone with `agent_step` (which never skips) from the chunk's own variates must give the same state, bit
     # for bit. Episodes of 60 steps (a skill needs longer to leave its valley from rest, so they end by timeouts)
-    # make the protocol run several times within the 400 steps.
+    # make the protocol run several times within the 400 steps. With 8 search candidates of the 64 nodes the
+    # chunk's search looks locally on some steps and at every node on others; `agent_step` always at every node.
+    monkeypatch.setattr(T, "SEARCH_CANDIDATES", 8)
     cfg = with_overrides(T.TaskConfig(n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400), over)
     # Without skills (pairs = []) every choice is a primitive: the top level works on every step of every lane.
     skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(3, skills=pairs), i, cfg) for i in range(3)])
@@ -396,6 +398,41 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs):
         assert int(st.record.count) >= 3  # the protocol ran
     changed = np.asarray(batch.top_w) != np.asarray(st0.top_w)
     assert changed.any()  # the top level learned
+
+
+def test_the_batch_search_gives_the_full_searchs_answer_inside_and_outside_the_radius():
+    """`TaskAgent.search_batch` on 3 lanes of 150 random nodes (K = 8): states near each lane's anchor (every lane
+    inside its radius: the local branch) and the same with one lane far off (the full branch) give the answer of
+    numpy's brute force, node and cluster."""
+    from imrl_jax.learn import options as opt
+
+    rng = np.random.default_rng(8)
+    tables, raw = [], []
+    for _ in range(3):
+        nodes = rng.random((150, 4)).astype(np.float32)
+        valid = rng.random(150) < 0.9
+        cluster = np.where(valid, rng.integers(0, 5, 150), -1)
+        raw.append((nodes, valid, cluster))
+        tables.append(opt.frozen_nodes(opt.SkillTable(
+            nodes=jnp.asarray(nodes), node_cluster=jnp.asarray(cluster), node_valid=jnp.asarray(valid),
+            option_src=jnp.full(2, -1), option_dst=jnp.full(2, -1), option_valid=jnp.array([True, False])), 8, 8))
+    fn = jax.tree.map(lambda *a: jnp.stack(a), *tables)
+    agent = T.TaskAgent(T.TaskConfig(), 2)
+    search = jax.jit(agent.search_batch)
+    inside = jax.jit(jax.vmap(lambda f, a, s: opt.near_inside(f, opt.near_row(f, a), s)))
+    seen = set()
+    for t in range(60):
+        anchor = np.array([rng.choice(np.flatnonzero(v)) for _, v, _ in raw], np.int32)
+        s = np.stack([raw[i][0][anchor[i]] for i in range(3)]) + rng.normal(0, 0.003, (3, 4)).astype(np.float32)
+        if t % 2:
+            s[t % 3] = rng.random(4)  # one lane far from its anchor
+        ins = np.asarray(inside(fn, jnp.asarray(anchor), jnp.asarray(s)))
+        seen.add(bool(ins.all()))
+        cl, node = search(fn, jnp.asarray(s), jnp.asarray(anchor))
+        for i, (nodes, valid, cluster) in enumerate(raw):
+            d2 = np.where(valid, ((nodes.astype(np.float64) - s[i]) ** 2).sum(1), np.inf)
+            assert int(node[i]) == int(np.argmin(d2)) and int(cl[i]) == int(cluster[int(node[i])])
+    assert seen == {True, False}  # both branches ran
 
 
 @pytest.mark.parametrize("agent", ["skills", "flat"])

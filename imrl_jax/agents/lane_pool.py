@@ -131,7 +131,8 @@ def _row(tree, i: int):
 
 def _signature(config, caps: dict[str, T.Capacity]) -> dict:
     return T.run_signature(config, layout="action_last", variates=T.variate_block(config.chunk_steps),
-                           choice_draw="u2", capacities={g: list(c) for g, c in sorted(caps.items())}, pool=True)
+                           choice_draw="u2", capacities={g: list(c) for g, c in sorted(caps.items())}, pool=True,
+                           lane_state="node")  # session 16: the lane state carries its nearest node
 
 
 def lane_group(parts: tuple, n_valleys: int = 2) -> str:

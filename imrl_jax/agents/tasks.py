@@ -63,6 +63,10 @@ from imrl_jax.learn.options import OptionConfig, SkillTable
 from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
 
 TABLE_FIELDS = ("nodes", "node_cluster", "node_valid", "option_src", "option_dst", "option_valid")
+# Candidates per node of the step's local nearest-node search (`TaskAgent.search_batch`; not a paper parameter: the
+# answer is the full search's). 64 of ~550 nodes: on Figure 7's states every lane of a 10-lane batch was within
+# its anchor's safe radius on 91 % of the steps (32: 42 %, 128: 99.7 %; docs/tasks.md, session 16).
+SEARCH_CANDIDATES = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -576,7 +580,8 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys
         offs.append(jnp.asarray(_fit(off, cap.options, 0.0), jnp.float32))
         ws.append(jnp.asarray(_fit(w, cap.options, 0.0), jnp.float32))
         cut_off[i, : len(c)] = c
-    nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, cap.k) for tb in tables])
+    nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, cap.k, SEARCH_CANDIDATES)
+                                                     for tb in tables])
     return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws),
                   cut_off=jnp.asarray(cut_off), nodes=nodes)
 
@@ -589,6 +594,7 @@ class TaskState:
     env_state: EnvState
     s: jax.Array  # (d,) scaled state
     cluster: jax.Array  # () int32 c(s), cached from the previous step's search
+    node: jax.Array  # () int32 the node nearest to s, where the next step's search looks first
     choice: jax.Array  # () int32 running choice: skill slot < O, or O + a for the primitive fallback a
     need_choice: jax.Array  # () bool
     s_start: jax.Array  # (d,) where the running choice was made
@@ -624,8 +630,9 @@ class TaskAgent:
                              action_last=True)
         obs, env_state = first_task(self.env, k_env, self.params, allowed_tasks(c))
         s = scale(obs, self.bounds)
+        cluster, node = options.nearest_node_frozen(skills.nodes, s)
         return TaskState(
-            env_state=env_state, s=s, cluster=options.nearest_cluster_frozen(skills.nodes, s),
+            env_state=env_state, s=s, cluster=cluster, node=node,
             choice=jnp.zeros((), jnp.int32), need_choice=jnp.asarray(True), s_start=s, smdp=qlearning.smdp_start(),
             option_w=cmac.to_action_last(skills.option_w), top_cmac=top_cmac,
             top_w=cmac.init_weights(top_cmac, self.n_choices, c.top_init_value), key=k_run,
@@ -714,12 +721,34 @@ class TaskAgent:
         env_state, record = self._protocol(st, stepped, terminated, truncated, u_act)
         return self._learn(st, skills, action, q_opt, stepped, env_state, record, reward, terminated, truncated)
 
+    def _after(self, stepped: EnvState, env_state: EnvState, terminated, truncated):
+        """(s', the state the next step starts from): they differ after a timeout with `timeout_reset`, where the
+        protocol put the car elsewhere."""
+        s_next = scale(self.env.get_obs(stepped), self.bounds)
+        if not self.config.timeout_reset:
+            return s_next, s_next
+        reset = truncated & ~terminated
+        return s_next, jnp.where(reset, scale(self.env.get_obs(env_state), self.bounds), s_next)
+
+    def search_batch(self, nodes: options.FrozenNodes, s: jax.Array, anchor: jax.Array):
+        """(cluster, node) nearest to each lane's s (lane axis first), the answer of `options.nearest_node_frozen`.
+        Where every lane's s is within the safe radius of its anchor (the node found last), the search looks at
+        the anchor's K candidates only; otherwise (one batch step in ~10 in Figure 7) at every node."""
+        full = jax.vmap(options.nearest_node_frozen)
+        if nodes.n_near == 0:
+            return full(nodes, s)
+        rows = jax.vmap(options.near_row)(nodes, anchor)
+        inside = jax.vmap(options.near_inside)(nodes, rows, s)
+        return jax.lax.cond(jnp.all(inside), lambda: jax.vmap(options.nearest_near)(nodes, rows, s),
+                            lambda: full(nodes, s))
+
     def _learn(self, st: TaskState, skills: Skills, action, q_opt, stepped: EnvState, env_state: EnvState,
-               record: EpisodeRecord, reward, terminated, truncated):
+               record: EpisodeRecord, reward, terminated, truncated, found=None):
         """4. The running skill learns; the lane state moves on. `stepped` is the domain's state after the step,
-        `env_state` the same after the protocol. Returns the lane state (top-level values untouched,
-        `need_choice` = the choice ended) and what the top level's update needs: (state, ended, s', terminated,
-        c(s'), the task this step ran under: the protocol may have drawn the next)."""
+        `env_state` the same after the protocol; `found`: ((s', s_after), (cluster, node) of s_after) when the
+        caller searched (the chunk does, for the whole batch), else None. Returns the lane state (top-level
+        values untouched, `need_choice` = the choice ended) and what the top level's update needs: (state, ended,
+        s', terminated, c(s'), the task this step ran under: the protocol may have drawn the next)."""
         c = self.config
         q = c.qlearning
         table = skills.table
@@ -727,19 +756,19 @@ class TaskAgent:
         choice, task = st.choice, st.env_state.task
         is_skill = choice < self.n_options
         opt = jnp.where(is_skill, choice, options.EXPLORATION)
-        s_next = scale(self.env.get_obs(stepped), self.bounds)
         # The search runs after the protocol: after a timeout with `timeout_reset` the car is elsewhere, and one
-        # search per step (a sixth of the step) serves the state the next step starts from.
+        # search per step serves the state the next step starts from.
+        if found is None:
+            s_next, s_after = self._after(stepped, env_state, terminated, truncated)
+            cluster_after, node_after = options.nearest_node_frozen(skills.nodes, s_after)
+        else:
+            (s_next, s_after), (cluster_after, node_after) = found
         if c.timeout_reset:
-            reset = truncated & ~terminated
-            s_after = jnp.where(reset, scale(self.env.get_obs(env_state), self.bounds), s_next)
-            cluster_after = options.nearest_cluster_frozen(skills.nodes, s_after)
             # The step that timed out learns as if s' were still in c(s): s' is one step from s, and this is one
             # step in 10⁴.
-            cluster_next = jnp.where(reset, st.cluster, cluster_after)
+            cluster_next = jnp.where(truncated & ~terminated, st.cluster, cluster_after)
         else:
-            s_after = s_next
-            cluster_after = cluster_next = options.nearest_cluster_frozen(skills.nodes, s_next)
+            cluster_next = cluster_after
 
         # 4. The running skill learns from its pseudo-reward only.
         trace = st.trace
@@ -765,7 +794,7 @@ class TaskAgent:
 
         ended = jnp.where(is_skill, skill_ended, True) | terminated | truncated
         smdp = qlearning.smdp_accumulate(st.smdp, reward, q.gamma)
-        st = st.replace(env_state=env_state, s=s_after, cluster=cluster_after,
+        st = st.replace(env_state=env_state, s=s_after, cluster=cluster_after, node=node_after,
                         need_choice=ended, smdp=smdp, option_w=option_w, record=record, trace=trace)
         return st, ended, s_next, terminated, cluster_next, task
 
@@ -784,7 +813,7 @@ class TaskAgent:
         needs them, which with skills running for tens of steps and episodes for thousands is most steps (the
         result is the same as stepping every lane, bit for bit: tested). The variates: `scan_in_blocks`."""
         choose, move, learn = jax.vmap(self._choose), jax.vmap(self._move), jax.vmap(self._learn)
-        protocol, top = jax.vmap(self._protocol), jax.vmap(self._top_update)
+        protocol, top, after = jax.vmap(self._protocol), jax.vmap(self._top_update), jax.vmap(self._after)
 
         def body(st, u):
             u_choice, u_act = self._split_u(u)
@@ -793,8 +822,10 @@ class TaskAgent:
             env_state, record = jax.lax.cond(jnp.any(terminated | truncated),
                                              lambda: protocol(st, stepped, terminated, truncated, u_act),
                                              lambda: (stepped, st.record))
+            states = after(stepped, env_state, terminated, truncated)
+            found = (states, self.search_batch(skills.nodes, states[1], st.node))
             st, ended, s_next, terminated, cluster_next, task = learn(st, skills, action, q_opt, stepped, env_state,
-                                                                      record, reward, terminated, truncated)
+                                                                      record, reward, terminated, truncated, found)
             top_w = jax.lax.cond(jnp.any(ended),
                                  lambda s: top(s, skills, ended, s_next, terminated, cluster_next, task),
                                  lambda s: s.top_w, st)

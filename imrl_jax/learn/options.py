@@ -111,7 +111,7 @@ def nearest_cluster(table: SkillTable, s: jax.Array) -> jax.Array:
 @struct.dataclass
 class FrozenNodes:
     """A table's nodes laid out for `nearest_cluster_frozen`, for a phase in which they do not move (the task
-    phase). Shapes: d = state dim, N = node capacity."""
+    phase). Shapes: d = state dim, N = node capacity, K = candidates per node (0: no local search)."""
 
     nodes_fm: jax.Array  # (d, N) float32, feature-major
     valid: jax.Array  # (N,) bool
@@ -119,14 +119,53 @@ class FrozenNodes:
     # first node's, and it carries that node's cluster: the search needs no gather by index.
     key: jax.Array
     k: jax.Array  # () float32, a power of two above every cluster + 1
+    # (N, d·K + K + 1) float32, one row per node a for `nearest_near`: the K valid nodes nearest to a (a itself
+    # first), feature-major (d rows of K), then their keys (inf where a lane has fewer than K nodes), then r²(a).
+    # Within r(a) of a, the nearest node is among these K (see `near_rows`).
+    near: jax.Array
+
+    @property
+    def n_near(self) -> int:
+        """K, the candidates per node (static)."""
+        return (self.near.shape[-1] - 1) // (self.nodes_fm.shape[-2] + 1)
 
 
-def frozen_nodes(table, k: int | None = None) -> FrozenNodes:
+def near_rows(nodes: np.ndarray, valid: np.ndarray, key: np.ndarray, n_near: int) -> np.ndarray:
+    """Host side: `FrozenNodes.near` of one table. nodes (N, d), valid (N,), key (N,); returns (N, d·K + K + 1).
+
+    With D(a) the distance from a to its (K+1)-th nearest valid node (a itself the first), r(a) = 0.49·D(a): for
+    |s − a| < r(a) the nearest node n* of s has |n* − a| ≤ 2|s − a| < 0.98·D(a), so n* and every node tied with it
+    are among the K candidates, and every other node is at least 0.51·D(a) from s, beyond any float rounding of the
+    distances. Rows of invalid nodes, and every row of a table without valid nodes, have r² = −1 (never inside)."""
+    nodes = np.asarray(nodes, np.float64)
+    n, d = nodes.shape
+    out = np.full((n, (d + 1) * n_near + 1), np.inf, np.float32)
+    out[:, -1] = -1.0
+    idx = np.flatnonzero(valid)
+    if n_near == 0 or idx.size == 0:
+        return out
+    pts = nodes[idx]
+    dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
+    order = np.argsort(dist, axis=1, kind="stable")
+    m = min(n_near, idx.size)
+    cand = order[:, :m]  # (n_valid, m) positions into idx
+    for j in range(d):
+        out[idx[:, None], j * n_near + np.arange(m)[None, :]] = pts[cand, j]
+    out[idx[:, None], d * n_near + np.arange(m)[None, :]] = np.asarray(key, np.float32)[idx[cand]]
+    far = np.take_along_axis(dist, order[:, n_near : n_near + 1], axis=1)[:, 0] if idx.size > n_near else None
+    # Fewer valid nodes than K: all are candidates, and the local search is exact everywhere.
+    out[idx, -1] = np.float32((0.49 * far) ** 2) if far is not None else np.float32(np.inf)
+    return out
+
+
+def frozen_nodes(table, k: int | None = None, n_near: int = 0) -> FrozenNodes:
     """Host side: `FrozenNodes` of a table (numpy arrays or a SkillTable of one seed). k: the key's power of two
-    (None: the smallest above every cluster + 1; give one k to stack tables). Raises when index · k + cluster + 1
-    could exceed 2²⁴ (float32 would no longer hold every key exactly)."""
+    (None: the smallest above every cluster + 1; give one k to stack tables). n_near: candidates per node for
+    `nearest_near` (0: none). Raises when index · k + cluster + 1 could exceed 2²⁴ (float32 would no longer hold
+    every key exactly)."""
     nodes = np.asarray(table.nodes, np.float32)
     cluster = np.asarray(table.node_cluster, np.int64)
+    valid = np.asarray(table.node_valid, bool)
     n = nodes.shape[0]
     need = int(max(cluster.max(initial=-1), -1)) + 2
     k = int(2 ** int(np.ceil(np.log2(max(need, 2))))) if k is None else int(k)
@@ -134,8 +173,28 @@ def frozen_nodes(table, k: int | None = None) -> FrozenNodes:
         raise ValueError(f"k must be a power of two >= max cluster + 2 = {need}, got {k}")
     if n * k > 1 << 24:
         raise ValueError(f"{n} nodes with cluster ids up to {need - 2}: index · {k} exceeds 2**24")
-    return FrozenNodes(nodes_fm=jnp.asarray(nodes.T.copy()), valid=jnp.asarray(np.asarray(table.node_valid, bool)),
-                       key=jnp.asarray(np.arange(n) * k + cluster + 1, jnp.float32), k=jnp.float32(k))
+    if n_near < 0:
+        raise ValueError(f"n_near must be >= 0, got {n_near}")
+    key = (np.arange(n) * k + cluster + 1).astype(np.float32)
+    return FrozenNodes(nodes_fm=jnp.asarray(nodes.T.copy()), valid=jnp.asarray(valid), key=jnp.asarray(key),
+                       k=jnp.float32(k), near=jnp.asarray(near_rows(nodes, valid, key, n_near)))
+
+
+def _decode(fn: FrozenNodes, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(cluster, node index) of a key; (−1, 0) for inf (no valid node)."""
+    node = jnp.floor(key / fn.k)
+    cluster = (key - node * fn.k - 1).astype(jnp.int32)
+    found = key < jnp.inf
+    return jnp.where(found, cluster, -1), jnp.where(found, node, 0.0).astype(jnp.int32)
+
+
+def nearest_node_frozen(fn: FrozenNodes, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(cluster, index) of the valid node nearest to s (d,), the first among ties: () int32 each; (−1, 0) for a
+    table without valid nodes. A NaN in s gives the first valid node."""
+    d2 = jnp.where(fn.valid, ops.sq_dist(fn.nodes_fm, s), jnp.inf)
+    m = jnp.min(d2)
+    key = jnp.min(jnp.where(fn.valid & ((d2 == m) | jnp.isnan(d2)), fn.key, jnp.inf))
+    return _decode(fn, key)
 
 
 def nearest_cluster_frozen(fn: FrozenNodes, s: jax.Array) -> jax.Array:
@@ -143,11 +202,28 @@ def nearest_cluster_frozen(fn: FrozenNodes, s: jax.Array) -> jax.Array:
     reduction yields the cluster itself, with no gather by the nearest node's index; on XLA's CPU backend that made
     the task phase's whole 10-lane step ~1.45× faster, though the two forms cost the same when timed alone
     (docs/tasks.md, session 13)."""
-    d2 = jnp.where(fn.valid, ops.sq_dist(fn.nodes_fm, s), jnp.inf)
+    return nearest_node_frozen(fn, s)[0]
+
+
+def near_row(fn: FrozenNodes, anchor: jax.Array) -> jax.Array:
+    """The `near` row of node `anchor` (one gather of d·K + K + 1 floats)."""
+    return fn.near[anchor]
+
+
+def near_inside(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> jax.Array:
+    """() bool: s is within r(a) of the row's node a, so `nearest_near` is exact there (False for NaN)."""
+    d, kk = fn.nodes_fm.shape[0], fn.n_near
+    a = row[: d * kk].reshape(d, kk)[:, 0]
+    return ops.sq_dist(a, s) < row[-1]
+
+
+def nearest_near(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`nearest_node_frozen` among the K candidates of a `near` row: the same answer wherever `near_inside`."""
+    d, kk = fn.nodes_fm.shape[0], fn.n_near
+    d2 = ops.sq_dist(row[: d * kk].reshape(d, kk), s)
+    keys = row[d * kk : d * kk + kk]
     m = jnp.min(d2)
-    key = jnp.min(jnp.where((d2 == m) | jnp.isnan(d2), fn.key, jnp.inf))
-    cluster = (key - jnp.floor(key / fn.k) * fn.k - 1).astype(jnp.int32)
-    return jnp.where(jnp.any(fn.valid), cluster, -1)
+    return _decode(fn, jnp.min(jnp.where(d2 == m, keys, jnp.inf)))
 
 
 def available_in_cluster(table: SkillTable, cluster: jax.Array) -> jax.Array:
