@@ -11,7 +11,8 @@ synthetic snapshot of `fig7_tasks.py --bench`):
 1. the whole chunk (`TaskAgent.run_chunk(..., donate=True)`, as `run_lanes` calls it; compile excluded) per step
    and per lane-step for each lane count;
 2. the parts of a step alone, for 10 lanes, each in a `lax.scan` of --steps steps on inputs drawn beforehand:
-   the nearest-node search (as a step runs it, and the session-12 form by index), one skill value lookup, a lookup
+   the nearest-node search over every node (and the session-12 form by index), the batch search of session 16 on
+   states near their anchors (its local branch on most steps), one skill value lookup, a lookup
    and an update, the skill's two lookups and its update (as a step runs them), the domain step with the scaled
    observation, one top-level lookup;
 3. with --shortcuts, two exact shortcuts of the nearest-node search, measured on the states of a real run
@@ -112,14 +113,14 @@ def parts(snap, args) -> None:
     lookup = jax.vmap(cmac.q_values)
 
     def two_lookups_update(w, x):
-        s, o, a, _ = x
+        s, o, a = x[:3]
         q = lookup(oc, w, s, o)
         q_next = lookup(oc, w, 1.0 - s, o)
         return jax.vmap(lambda p, w, s, a, o, q, y: cmac.update(p, w, s, a, y, 1.0, o, q=q[a]))(
             oc, w, s, a, o, q, q_next.max(axis=-1)), None
 
     def lookup_update(w, x):
-        s, o, a, _ = x
+        s, o, a = x[:3]
         q = lookup(oc, w, s, o)
         return jax.vmap(lambda p, w, s, a, o, q: cmac.update(p, w, s, a, -1.0, 1.0, o, q=q[a]))(
             oc, w, s, a, o, q), None
@@ -129,10 +130,21 @@ def parts(snap, args) -> None:
             None, es, x[2], agent.params)
         return es, (scale(obs, agent.bounds), terminated | truncated)
 
+    # States a little off random valid nodes (their anchors): the batch search's local branch on most steps.
+    valid = np.asarray(skills.table.node_valid)
+    rng = np.random.default_rng(3)
+    anchors = np.stack([rng.choice(np.flatnonzero(v), steps) for v in valid], 1).astype(np.int32)  # (steps, lanes)
+    near_s = np.asarray(skills.table.nodes)[np.arange(lanes)[None], anchors]
+    near_s = jnp.asarray(near_s + rng.normal(0, 0.005, near_s.shape), jnp.float32)
+    xs = (*xs, near_s, jnp.asarray(anchors))
+    inside = jax.jit(jax.vmap(jax.vmap(lambda f, a, s: options.near_inside(f, options.near_row(f, a), s)),
+                              in_axes=(None, 0, 0)))(skills.nodes, jnp.asarray(anchors), near_s)
     # The read-only parts return their values as scan outputs, so that nothing but the part itself is timed.
     cases = [
-        ("nearest-node search (as a step runs it)", None,
+        ("nearest-node search, every node", None,
          lambda c, x: (c, jax.vmap(options.nearest_cluster_frozen)(skills.nodes, x[0]))),
+        (f"batch search near the anchors ({float(jnp.mean(jnp.all(inside, 1))):.0%} of steps local)", None,
+         lambda c, x: (c, agent.search_batch(skills.nodes, x[4], x[5])[0])),
         ("nearest-node search, by index (session 12)", None,
          lambda c, x: (c, jax.vmap(options.nearest_cluster)(skills.table, x[0]))),
         ("skill value lookup", None, lambda c, x: (c, lookup(oc, st.option_w, x[0], x[1]))),

@@ -376,6 +376,7 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, monke
     # make the protocol run several times within the 400 steps. With 8 search candidates of the 64 nodes the
     # chunk's search looks locally on some steps and at every node on others; `agent_step` always at every node.
     monkeypatch.setattr(T, "SEARCH_CANDIDATES", 8)
+    monkeypatch.setattr(T, "SEARCH_MIN_NODES", 0)
     cfg = with_overrides(T.TaskConfig(n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400), over)
     # Without skills (pairs = []) every choice is a primitive: the top level works on every step of every lane.
     skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(3, skills=pairs), i, cfg) for i in range(3)])
@@ -433,6 +434,12 @@ def test_the_batch_search_gives_the_full_searchs_answer_inside_and_outside_the_r
             d2 = np.where(valid, ((nodes.astype(np.float64) - s[i]) ** 2).sum(1), np.inf)
             assert int(node[i]) == int(np.argmin(d2)) and int(cl[i]) == int(cluster[int(node[i])])
     assert seen == {True, False}  # both branches ran
+    # stack_skills gives candidates only where the node capacity exceeds SEARCH_MIN_NODES.
+    cfg = T.TaskConfig()
+    parts = [T.skills_from_snapshot(handmade_snapshot(1), 0, cfg)]
+    assert T.stack_skills(parts).nodes.n_near == 0
+    big = T.skills_capacity(parts)._replace(nodes=T.SEARCH_MIN_NODES + 1)
+    assert T.stack_skills(parts, capacity=big).nodes.n_near == T.SEARCH_CANDIDATES
 
 
 @pytest.mark.parametrize("agent", ["skills", "flat"])

@@ -67,6 +67,10 @@ TABLE_FIELDS = ("nodes", "node_cluster", "node_valid", "option_src", "option_dst
 # answer is the full search's). 64 of ~550 nodes: on Figure 7's states every lane of a 10-lane batch was within
 # its anchor's safe radius on 91 % of the steps (32: 42 %, 128: 99.7 %; docs/tasks.md, session 16).
 SEARCH_CANDIDATES = 64
+# Batches of at most this many node slots search every node: there the full search costs about what the local
+# one's gather, radius test and branch cost (10 lanes of 244 slots: 20.9 against 20.1 µs per step; of 384-585
+# slots the local search saves 17-22 %; session 16).
+SEARCH_MIN_NODES = 256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -561,7 +565,8 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys
                  capacity: Capacity | None = None) -> Skills:
     """Stack lanes, trimming the node and option capacities to what some lane uses (a smaller nearest-node search
     and smaller value tables), or fitting them to `capacity` (at least `skills_capacity(parts)`; a ValueError
-    names what does not fit)."""
+    names what does not fit). The nodes get `SEARCH_CANDIDATES` candidates each for the step's local search where
+    the node capacity exceeds `SEARCH_MIN_NODES`, none otherwise."""
     need, cuts = _capacity_and_cuts(parts, n_valleys)
     cap = need if capacity is None else Capacity(*capacity)
     short = [f for f, a, b in zip(Capacity._fields, cap, need, strict=True) if a < b]
@@ -580,8 +585,8 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys
         offs.append(jnp.asarray(_fit(off, cap.options, 0.0), jnp.float32))
         ws.append(jnp.asarray(_fit(w, cap.options, 0.0), jnp.float32))
         cut_off[i, : len(c)] = c
-    nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, cap.k, SEARCH_CANDIDATES)
-                                                     for tb in tables])
+    n_near = SEARCH_CANDIDATES if cap.nodes > SEARCH_MIN_NODES else 0
+    nodes = jax.tree.map(lambda *a: jnp.stack(a), *[options.frozen_nodes(tb, cap.k, n_near) for tb in tables])
     return Skills(table=options.stack(tables), option_offsets=jnp.stack(offs), option_w=jnp.stack(ws),
                   cut_off=jnp.asarray(cut_off), nodes=nodes)
 
@@ -594,7 +599,8 @@ class TaskState:
     env_state: EnvState
     s: jax.Array  # (d,) scaled state
     cluster: jax.Array  # () int32 c(s), cached from the previous step's search
-    node: jax.Array  # () int32 the node nearest to s, where the next step's search looks first
+    node: jax.Array  # () int32 the node nearest to s, where the next step's search looks first (kept only where
+    # the batch's nodes have search candidates, `FrozenNodes.n_near` > 0)
     choice: jax.Array  # () int32 running choice: skill slot < O, or O + a for the primitive fallback a
     need_choice: jax.Array  # () bool
     s_start: jax.Array  # (d,) where the running choice was made
@@ -733,10 +739,11 @@ class TaskAgent:
     def search_batch(self, nodes: options.FrozenNodes, s: jax.Array, anchor: jax.Array):
         """(cluster, node) nearest to each lane's s (lane axis first), the answer of `options.nearest_node_frozen`.
         Where every lane's s is within the safe radius of its anchor (the node found last), the search looks at
-        the anchor's K candidates only; otherwise (one batch step in ~10 in Figure 7) at every node."""
-        full = jax.vmap(options.nearest_node_frozen)
+        the anchor's K candidates only; otherwise (one batch step in ~10 in Figure 7) at every node. Without
+        candidates (`n_near` 0) the node is not tracked: `anchor` comes back as it was, with the clusters."""
         if nodes.n_near == 0:
-            return full(nodes, s)
+            return jax.vmap(options.nearest_cluster_frozen)(nodes, s), anchor
+        full = jax.vmap(options.nearest_node_frozen)
         rows = jax.vmap(options.near_row)(nodes, anchor)
         inside = jax.vmap(options.near_inside)(nodes, rows, s)
         return jax.lax.cond(jnp.all(inside), lambda: jax.vmap(options.nearest_near)(nodes, rows, s),
@@ -760,7 +767,10 @@ class TaskAgent:
         # search per step serves the state the next step starts from.
         if found is None:
             s_next, s_after = self._after(stepped, env_state, terminated, truncated)
-            cluster_after, node_after = options.nearest_node_frozen(skills.nodes, s_after)
+            if skills.nodes.n_near == 0:  # as `search_batch`: the node is tracked only for the local search
+                cluster_after, node_after = options.nearest_cluster_frozen(skills.nodes, s_after), st.node
+            else:
+                cluster_after, node_after = options.nearest_node_frozen(skills.nodes, s_after)
         else:
             (s_next, s_after), (cluster_after, node_after) = found
         if c.timeout_reset:
