@@ -250,7 +250,7 @@ def test_near_rows_hold_the_k_nearest_and_a_radius_within_which_they_contain_the
 
 def test_near_rows_of_small_and_empty_tables():
     """Fewer valid nodes than K: every valid node is a candidate and r² = inf (the local search is exact
-    everywhere); no valid node: never inside, and the full search gives (−1, 0)."""
+    everywhere); no valid node: always inside, and the local and the full search give (−1, 0)."""
     rng = np.random.default_rng(6)
     nodes = rng.random((10, 4)).astype(np.float32)
     valid = np.arange(10) < 6
@@ -267,7 +267,9 @@ def test_near_rows_of_small_and_empty_tables():
         assert int(i) == _ref_node(nodes, valid, np.asarray(s)) and (int(c), int(i)) == tuple(
             int(v) for v in opt.nearest_node_frozen(fn, s))
     empty = opt.frozen_nodes(opt.SkillTable.empty(16, 2, 4), n_near=8)
-    assert not bool(opt.near_inside(empty, opt.near_row(empty, jnp.int32(0)), jnp.zeros(4)))
+    row = opt.near_row(empty, jnp.int32(0))
+    assert bool(opt.near_inside(empty, row, jnp.zeros(4)))
+    assert tuple(int(v) for v in opt.nearest_near(empty, row, jnp.zeros(4))) == (-1, 0)
     assert tuple(int(v) for v in opt.nearest_node_frozen(empty, jnp.zeros(4))) == (-1, 0)
     with pytest.raises(ValueError, match="n_near"):
         opt.frozen_nodes(table, n_near=-1)

@@ -136,13 +136,18 @@ def near_rows(nodes: np.ndarray, valid: np.ndarray, key: np.ndarray, n_near: int
     With D(a) the distance from a to its (K+1)-th nearest valid node (a itself the first), r(a) = 0.49·D(a): for
     |s − a| < r(a) the nearest node n* of s has |n* − a| ≤ 2|s − a| < 0.98·D(a), so n* and every node tied with it
     are among the K candidates, and every other node is at least 0.51·D(a) from s, beyond any float rounding of the
-    distances. Rows of invalid nodes, and every row of a table without valid nodes, have r² = −1 (never inside)."""
+    distances. Rows of invalid nodes have r² = −1 (never inside); a table without valid nodes has r² = inf in every
+    row and no candidates, so its local search gives (−1, 0) as the full one does, and such a lane does not hold its
+    batch to the full search."""
     nodes = np.asarray(nodes, np.float64)
     n, d = nodes.shape
     out = np.full((n, (d + 1) * n_near + 1), np.inf, np.float32)
     out[:, -1] = -1.0
     idx = np.flatnonzero(valid)
-    if n_near == 0 or idx.size == 0:
+    if n_near == 0:
+        return out
+    if idx.size == 0:
+        out[:, -1] = np.inf
         return out
     pts = nodes[idx]
     dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
@@ -215,10 +220,11 @@ def near_row(fn: FrozenNodes, anchor: jax.Array) -> jax.Array:
 
 
 def near_inside(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> jax.Array:
-    """() bool: s is within r(a) of the row's node a, so `nearest_near` is exact there (False for NaN)."""
+    """() bool: s is within r(a) of the row's node a, so `nearest_near` is exact there (False for NaN; True
+    everywhere for r² = inf, a table with at most K nodes, even an empty one, whose a is at inf)."""
     d, kk = fn.nodes_fm.shape[0], fn.n_near
     a = row[: d * kk].reshape(d, kk)[:, 0]
-    return ops.sq_dist(a, s) < row[-1]
+    return ops.sq_dist(a, s) <= row[-1]
 
 
 def nearest_near(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array]:
