@@ -599,8 +599,7 @@ class TaskState:
     env_state: EnvState
     s: jax.Array  # (d,) scaled state
     cluster: jax.Array  # () int32 c(s), cached from the previous step's search
-    node: jax.Array  # () int32 the node nearest to s, where the next step's search looks first (kept only where
-    # the batch's nodes have search candidates, `FrozenNodes.n_near` > 0)
+    node: jax.Array  # () int32 the node nearest to s, where the next step's search looks first
     choice: jax.Array  # () int32 running choice: skill slot < O, or O + a for the primitive fallback a
     need_choice: jax.Array  # () bool
     s_start: jax.Array  # (d,) where the running choice was made
@@ -739,11 +738,11 @@ class TaskAgent:
     def search_batch(self, nodes: options.FrozenNodes, s: jax.Array, anchor: jax.Array):
         """(cluster, node) nearest to each lane's s (lane axis first), the answer of `options.nearest_node_frozen`.
         Where every lane's s is within the safe radius of its anchor (the node found last), the search looks at
-        the anchor's K candidates only; otherwise (one batch step in ~10 in Figure 7) at every node. Without
-        candidates (`n_near` 0) the node is not tracked: `anchor` comes back as it was, with the clusters."""
-        if nodes.n_near == 0:
-            return jax.vmap(options.nearest_cluster_frozen)(nodes, s), anchor
+        the anchor's K candidates only; otherwise (one batch step in ~10 in Figure 7, and always without
+        candidates, `n_near` 0) at every node."""
         full = jax.vmap(options.nearest_node_frozen)
+        if nodes.n_near == 0:
+            return full(nodes, s)
         rows = jax.vmap(options.near_row)(nodes, anchor)
         inside = jax.vmap(options.near_inside)(nodes, rows, s)
         return jax.lax.cond(jnp.all(inside), lambda: jax.vmap(options.nearest_near)(nodes, rows, s),
@@ -767,10 +766,7 @@ class TaskAgent:
         # search per step serves the state the next step starts from.
         if found is None:
             s_next, s_after = self._after(stepped, env_state, terminated, truncated)
-            if skills.nodes.n_near == 0:  # as `search_batch`: the node is tracked only for the local search
-                cluster_after, node_after = options.nearest_cluster_frozen(skills.nodes, s_after), st.node
-            else:
-                cluster_after, node_after = options.nearest_node_frozen(skills.nodes, s_after)
+            cluster_after, node_after = options.nearest_node_frozen(skills.nodes, s_after)
         else:
             (s_next, s_after), (cluster_after, node_after) = found
         if c.timeout_reset:

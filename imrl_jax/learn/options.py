@@ -207,11 +207,7 @@ def nearest_cluster_frozen(fn: FrozenNodes, s: jax.Array) -> jax.Array:
     reduction yields the cluster itself, with no gather by the nearest node's index; on XLA's CPU backend that made
     the task phase's whole 10-lane step ~1.45× faster, though the two forms cost the same when timed alone
     (docs/tasks.md, session 13)."""
-    d2 = jnp.where(fn.valid, ops.sq_dist(fn.nodes_fm, s), jnp.inf)
-    m = jnp.min(d2)
-    key = jnp.min(jnp.where((d2 == m) | jnp.isnan(d2), fn.key, jnp.inf))
-    cluster = (key - jnp.floor(key / fn.k) * fn.k - 1).astype(jnp.int32)
-    return jnp.where(jnp.any(fn.valid), cluster, -1)
+    return nearest_node_frozen(fn, s)[0]
 
 
 def near_row(fn: FrozenNodes, anchor: jax.Array) -> jax.Array:
