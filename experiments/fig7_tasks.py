@@ -17,7 +17,7 @@ is cached under --out/<setting>/. While a task-phase call runs, its lanes' state
 --out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
 from there. On a CPU the lanes of every setting run through one batch of --pool-batch lanes per core (--batch
 pool, the default: a finished lane's slot goes to the next lane of the queue, imrl_jax.agents.lane_pool, and lanes
-with fewer skills than valleys batch apart; finished lanes are kept in --out/<setting>/lane_<k>.npz and the pools'
+with fewer skills than valleys, or none, batch apart; finished lanes are kept in --out/<setting>/lane_<k>.npz and the pools'
 state in --out/pool_*.pkl); with --batch setting the settings run side by side, one process per core, queueing for
 the cores longest first (--processes). A setting whose lanes start from the same skills as another's is run once.
 Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured
@@ -262,8 +262,8 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     """The task phase of `settings` [(label, snapshot)] (and the flat agent) through lane pools, one process per
     core, all sharing one queue of lanes (in the order of `settings`, flat first of all so that the other processes
     fill their batches meanwhile) and a compilation cache; each setting is collected into --out/<label>/ once its
-    lanes are done. Lanes with fewer skills than valleys batch apart, with capacities of their own
-    (`lane_pool.lane_group`). Lanes held by the pool checkpoints of an interrupted run go on from there."""
+    lanes are done. Lanes with fewer skills than valleys, and lanes without skills, batch apart, with capacities of
+    their own (`lane_pool.lane_group`). Lanes held by the pool checkpoints of an interrupted run go on from there."""
     import shutil
     import tempfile
 

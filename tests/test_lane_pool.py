@@ -65,6 +65,35 @@ def test_a_lane_does_not_depend_on_the_capacities_of_its_batch():
         T.stack_skills(parts, capacity=need._replace(options=need.options - 1))
 
 
+def test_a_lane_without_skills_gives_the_same_numbers_with_one_option_slot():
+    """One option slot (the exploration slot alone) makes the agent `skill_free`: it skips the skills' values and
+    the nearest-node search. A lane without skills gives the same numbers as at a larger capacity, where the step
+    does both: records, states, variates and the top level's primitive columns, bit for bit (its c(s) is not
+    tracked without skills)."""
+    cfg = dataclasses.replace(SMALL, n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400,
+                              timeout_reset=True)
+    parts = [T.skills_from_snapshot(handmade_snapshot(2, n_options=6, skills=[]), i, cfg) for i in range(2)]
+    need = T.skills_capacity(parts)
+    assert need.options == 1 and P.lane_group(parts[0]) == P.NONE
+    out = {}
+    for name, cap in (("one", need), ("three", need._replace(options=3))):
+        skills = T.stack_skills(parts, capacity=cap)
+        agent = T.TaskAgent(cfg, cap.options)
+        assert agent.skill_free == (name == "one")
+        st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in (3, 4)]), skills)
+        st = agent.run_chunk(agent.run_chunk(st, skills), skills)
+        out[name] = (jax.device_get(st), cap.options)
+    (a, oa), (b, ob) = out["one"], out["three"]
+    assert int(a.record.count.min()) >= 3 and (a.top_w != 0).any()
+    for f in ("s", "need_choice", "s_start", "key"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    for x, y in zip(jax.tree.leaves((a.env_state, a.record, a.smdp)), jax.tree.leaves((b.env_state, b.record, b.smdp)),
+                    strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a.choice - oa + ob, b.choice)
+    np.testing.assert_array_equal(a.top_w[..., oa:], b.top_w[..., ob:])
+
+
 CFG = dataclasses.replace(SMALL, n_episodes=4, chunk_steps=300)
 
 
@@ -80,7 +109,7 @@ def _settings(tmp_path):
     alone = {}
     for k in snaps:  # each setting alone, at the pool's option capacity (its numbers do not depend on it)
         sk = T.stack_skills([T.skills_from_snapshot(snaps[k], i, CFG) for i in range(len(seeds[k]))],
-                            capacity=T.Capacity(P.node_slots(parts, cap), *cap[1:]))
+                            capacity=cap)
         agent = T.TaskAgent(CFG, cap.options)
         st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
         st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
@@ -166,9 +195,9 @@ def test_the_queue_hands_out_each_item_once_and_resume_items_only_when_asked(tmp
 
 
 def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, monkeypatch):
-    # Settings whose lanes have 8, 2 and 0 skills: the last two (fewer skills than the 4 valleys) form the FEW
-    # group. A batch never mixes groups, the FEW batches run with their own (smaller) option capacity, and every
-    # setting still gives what it gives alone.
+    # Settings whose lanes have 8, 2 and 0 skills: the ones with 2 (fewer skills than the 4 valleys) form the FEW
+    # group, the one with none the NONE group. A batch never mixes groups, each group's batches run with its own
+    # (smaller) option capacity, and every setting still gives what it gives alone.
     snaps = {"many": handmade_snapshot(2, n_options=12), "two": handmade_snapshot(2, n_options=6, skills=ADJACENT[:2]),
              "none": handmade_snapshot(1, n_options=6, skills=[])}
     seeds = {"many": [0], "two": [2, 3], "none": [4]}
@@ -177,13 +206,13 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
         R.write_npz(tmp_path / f"{k}.npz", snap)
         parts[k] = [T.skills_from_snapshot(snap, i, CFG) for i in range(len(seeds[k]))]
         items += P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k, [P.lane_group(p) for p in parts[k]])
-    assert [it["group"] for it in items] == [P.MANY] + [P.FEW] * 3
-    for g in (P.MANY, P.FEW):
+    assert [it["group"] for it in items] == [P.MANY] + [P.FEW] * 2 + [P.NONE]
+    for g in (P.MANY, P.FEW, P.NONE):
         caps[g] = T.skills_capacity([p for k in snaps for p in parts[k] if P.lane_group(p) == g])
-    assert caps[P.FEW].options == 3 < caps[P.MANY].options  # exploration and two skills
+    assert caps[P.NONE].options == 1 < caps[P.FEW].options == 3 < caps[P.MANY].options  # exploration, two skills
     for k in snaps:  # each setting alone (at its group's capacity: the pool's shapes, so compiled once)
         cap = caps[P.lane_group(parts[k][0])]
-        sk = T.stack_skills(parts[k], capacity=T.Capacity(P.node_slots(parts[k], cap), *cap[1:]))
+        sk = T.stack_skills(parts[k], capacity=cap)
         agent = T.TaskAgent(CFG, cap.options)
         st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
         st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
@@ -195,7 +224,7 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
 
     def spy(self, st, consts, **kw):
         n_skills = np.asarray(consts.table.option_valid)[:, 1:].sum(axis=1)
-        calls.append((self.n_options, tuple(n_skills < 4)))
+        calls.append((self.n_options, tuple(np.where(n_skills == 0, P.NONE, np.where(n_skills < 4, P.FEW, P.MANY)))))
         return real(self, st, consts, **kw)
 
     monkeypatch.setattr(T.TaskAgent, "run_chunk", spy)
@@ -203,10 +232,10 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
     assert queue.capacities == caps and queue.capacity.options == caps[P.MANY].options
     P.run_pool(CFG, queue, batch=2, progress=False)
     # Without groups the first batch would have taken a lane of "two" beside the one of "many".
-    assert (True, True) in {few for _, few in calls} and (False,) in {few for _, few in calls}
-    for options, few in calls:
-        assert len(set(few)) == 1  # one group per batch
-        assert options == caps[P.FEW if few[0] else P.MANY].options
+    assert {(P.FEW, P.FEW), (P.MANY,), (P.NONE,)} <= {g for _, g in calls}
+    for options, g in calls:
+        assert len(set(g)) == 1  # one group per batch
+        assert options == caps[g[0]].options
     for k, (lengths, tasks, solved) in alone.items():
         got = P.collect(CFG, k, seeds[k], tmp_path / k)
         np.testing.assert_array_equal(got.steps_per_episode, lengths)

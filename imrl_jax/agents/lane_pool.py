@@ -16,9 +16,11 @@ are written there every `checkpoint_every_s`; the next run queues that file firs
 and the worker that draws it takes its lanes over.
 
 Lanes come in groups (`lane_group`): a lane with fewer skills than valleys chooses a primitive action on most steps,
-so its top level works on every step, and a batch pays that for all its lanes. A batch therefore holds lanes of one
-group only (it shrinks rather than take a lane of another), and each group has its own capacities (the queue's
-`capacities`): lanes with few skills run with few option slots (docs/tasks.md, session 15).
+so its top level works on every step, and a batch pays that for all its lanes; a lane without skills needs neither
+skill values nor the nearest-node search, which the others' need. A batch therefore holds lanes of one group only
+(it shrinks rather than take a lane of another), and each group has its own capacities (the queue's
+`capacities`): lanes with few skills run with few option slots (docs/tasks.md, session 15), lanes without skills
+with one, which leaves out the skills' part of the step (session 17).
 """
 
 from __future__ import annotations
@@ -42,8 +44,7 @@ import numpy as np
 from imrl_jax.agents import tasks as T
 from imrl_jax.analysis import results as results_io
 
-NODE_BUCKET = 64  # node slots are padded to a multiple of this: fewer shapes to compile as the batch changes
-FEW, MANY = "few", "many"  # lane groups (`lane_group`)
+NONE, FEW, MANY = "none", "few", "many"  # lane groups (`lane_group`)
 
 
 @dataclasses.dataclass(eq=False)  # compared by identity (`pending.remove`)
@@ -115,12 +116,6 @@ class WorkQueue:
         return None
 
 
-def node_slots(parts: Sequence[tuple], cap: T.Capacity) -> int:
-    """Node capacity for a batch of these lanes: what the largest needs, rounded up to NODE_BUCKET (at most cap)."""
-    need = max(max(int(np.flatnonzero(t["node_valid"]).max(initial=-1)) + 1, 1) for t, _, _ in parts)
-    return min(cap.nodes, -(-need // NODE_BUCKET) * NODE_BUCKET)
-
-
 def _host(tree):
     return jax.tree.map(lambda x: np.array(x), tree)  # a copy: the device buffers are donated to the next chunk
 
@@ -136,11 +131,13 @@ def _signature(config, caps: dict[str, T.Capacity]) -> dict:
 
 
 def lane_group(parts: tuple, n_valleys: int = 2) -> str:
-    """FEW for a lane with fewer skills than the domain has valleys (some valley has none: there the top level
-    chooses a primitive action on every step), else MANY. parts: `tasks.skills_from_snapshot` of the lane."""
+    """NONE for a lane without skills (its capacity, one option slot, makes its agent `skill_free`: no skill
+    values, no nearest-node search), FEW for one with fewer skills than the domain has valleys (some valley has
+    none: there the top level chooses a primitive action on every step), else MANY. parts:
+    `tasks.skills_from_snapshot` of the lane."""
     table = parts[0]
     n_skills = int(np.count_nonzero(np.asarray(table["option_valid"])[1:]))  # slot 0 is exploration
-    return FEW if n_skills < n_valleys**2 else MANY
+    return NONE if n_skills == 0 else FEW if n_skills < n_valleys**2 else MANY
 
 
 def lane_items(label: str, snapshot: str | Path, seeds: Sequence[int], folder: str | Path,
@@ -221,7 +218,7 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
     def start(item: dict) -> _Lane:
         ln = _Lane(item, parts_of(item))
         cap = caps[group_of(item)]
-        sk = T.stack_skills([ln.parts], config.n_valleys, T.Capacity(node_slots([ln.parts], cap), *cap[1:]))
+        sk = T.stack_skills([ln.parts], config.n_valleys, cap)
         ln.state = _row(_host(agent_for(cap)[1](jax.random.PRNGKey(int(item["seed"]))[None], sk)), 0)
         return ln
 
@@ -298,7 +295,10 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
         _, _, chunk = agent_for(cap)
         if carry is None:
             parts = [ln.parts for ln in slots]
-            consts = T.stack_skills(parts, config.n_valleys, T.Capacity(node_slots(parts, cap), *cap[1:]))
+            # Every batch of a group has the group's node slots, whichever lanes it holds: one shape per batch
+            # size, compiled once for both workers (trimmed to the batch's lanes, the slots changed with them and
+            # each change compiled anew; the search looks at every node on ~1 step in 10 only, session 17).
+            consts = T.stack_skills(parts, config.n_valleys, cap)
             carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots])
         shape = (len(slots), int(consts.nodes.valid.shape[1]), cap.options)
         tc = time.perf_counter()

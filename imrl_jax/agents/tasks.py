@@ -623,6 +623,10 @@ class TaskAgent:
         self.bounds = self.env.bounds
         self.n_options = int(n_options)
         self.n_choices = self.n_options + self.env.n_actions
+        # One option slot is the exploration slot alone, which is never a choice: no skill can run, every choice
+        # is a primitive action, and a step needs neither the skills' values nor c(s') (docs/tasks.md, session
+        # 17: the lanes without skills batch apart with this capacity).
+        self.skill_free = self.n_options == 1
         self._chunk = jax.jit(self._scan_chunk)
         # Donating the lane state lets XLA update the value tables in place; otherwise every call copies them
         # (~100 MB for 10 lanes) into fresh pages (docs/tasks.md, session 12).
@@ -704,11 +708,15 @@ class TaskAgent:
         reward, terminated, truncated)."""
         q = self.config.qlearning
         choice = st.choice
-        is_skill = choice < self.n_options
-        opt = jnp.where(is_skill, choice, options.EXPLORATION)
-        q_opt = cmac.q_values(self.option_cmac(skills), st.option_w, st.s, opt)
-        u_eps = u_act[: self.env.n_actions + 1]
-        action = jnp.where(is_skill, qlearning.epsilon_greedy_u(u_eps, q_opt, q.epsilon), choice - self.n_options)
+        if self.skill_free:  # the first step chooses before it acts, so choice >= n_options here
+            q_opt, action = jnp.zeros(self.env.n_actions, jnp.float32), choice - self.n_options
+        else:
+            is_skill = choice < self.n_options
+            opt = jnp.where(is_skill, choice, options.EXPLORATION)
+            q_opt = cmac.q_values(self.option_cmac(skills), st.option_w, st.s, opt)
+            u_eps = u_act[: self.env.n_actions + 1]
+            action = jnp.where(is_skill, qlearning.epsilon_greedy_u(u_eps, q_opt, q.epsilon),
+                               choice - self.n_options)
         obs, env_state, reward, terminated, truncated, _ = self.env.step(st.key, st.env_state, action, self.params)
         return action, q_opt, env_state, reward, terminated, truncated
 
@@ -734,6 +742,13 @@ class TaskAgent:
             return s_next, s_next
         reset = truncated & ~terminated
         return s_next, jnp.where(reset, scale(self.env.get_obs(env_state), self.bounds), s_next)
+
+    def _search_one(self, skills: Skills, st: TaskState, s: jax.Array):
+        """(cluster, node) nearest to one lane's s; without skills (`skill_free`) c(s) decides nothing and is not
+        searched: the lane keeps the cluster and node of its start."""
+        if self.skill_free:
+            return st.cluster, st.node
+        return options.nearest_node_frozen(skills.nodes, s)
 
     def search_batch(self, nodes: options.FrozenNodes, s: jax.Array, anchor: jax.Array):
         """(cluster, node) nearest to each lane's s (lane axis first), the answer of `options.nearest_node_frozen`.
@@ -766,9 +781,14 @@ class TaskAgent:
         # search per step serves the state the next step starts from.
         if found is None:
             s_next, s_after = self._after(stepped, env_state, terminated, truncated)
-            cluster_after, node_after = options.nearest_node_frozen(skills.nodes, s_after)
+            cluster_after, node_after = self._search_one(skills, st, s_after)
         else:
             (s_next, s_after), (cluster_after, node_after) = found
+        if self.skill_free:  # a primitive action is a choice of one step, and no skill learns
+            smdp = qlearning.smdp_accumulate(st.smdp, reward, q.gamma)
+            ended = jnp.ones((), bool)
+            st = st.replace(env_state=env_state, s=s_after, need_choice=ended, smdp=smdp, record=record)
+            return st, ended, s_next, terminated, st.cluster, task
         if c.timeout_reset:
             # The step that timed out learns as if s' were still in c(s): s' is one step from s, and this is one
             # step in 10⁴.
@@ -829,7 +849,8 @@ class TaskAgent:
                                              lambda: protocol(st, stepped, terminated, truncated, u_act),
                                              lambda: (stepped, st.record))
             states = after(stepped, env_state, terminated, truncated)
-            found = (states, self.search_batch(skills.nodes, states[1], st.node))
+            found = (states, (st.cluster, st.node) if self.skill_free else
+                      self.search_batch(skills.nodes, states[1], st.node))
             st, ended, s_next, terminated, cluster_next, task = learn(st, skills, action, q_opt, stepped, env_state,
                                                                       record, reward, terminated, truncated, found)
             top_w = jax.lax.cond(jnp.any(ended),
