@@ -17,11 +17,10 @@ is cached under --out/<setting>/. While a task-phase call runs, its lanes' state
 --out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
 from there. On a CPU the lanes of every setting run through one batch of --pool-batch lanes per core (--batch
 pool, the default: a finished lane's slot goes to the next lane of the queue, imrl_jax.agents.lane_pool, and lanes
-with fewer skills than valleys, or none, batch apart; finished lanes are kept in --out/<setting>/lane_<k>.npz and the pools'
-state in --out/pool_*.pkl); with --batch setting the settings run side by side, one process per core, queueing for
-the cores longest first (--processes). A setting whose lanes start from the same skills as another's is run once.
-Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured
-numbers.
+with fewer skills than valleys, or none, batch apart; finished lanes are kept in --out/<setting>/lane_<k>.npz and the
+pools' state in --out/pool_*.pkl); with --batch setting the settings run side by side, one process per core,
+queueing for the cores longest first (--processes). A setting whose lanes start from the same skills as another's is
+run once. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured numbers.
 """
 
 from __future__ import annotations
