@@ -2,6 +2,7 @@
 of settings gives each setting what it gives alone, also after an interruption."""
 
 import dataclasses
+import time
 
 import jax
 import jax.numpy as jnp
@@ -181,6 +182,49 @@ def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="another run"):
         P.run_pool(dataclasses.replace(CFG, n_episodes=5), P.WorkQueue.create(tmp_path / "other", other, cap),
                    progress=False)
+
+
+def test_a_worker_left_without_lanes_takes_half_of_the_other_workers_batch(tmp_path, monkeypatch):
+    """Two workers (threads of this process) on one queue: A claims every lane; B, finding the queue empty, waits
+    until A hands half its batch over, runs those lanes, and each setting still gives what it gives alone."""
+    import threading
+
+    items, cap, alone, seeds = _settings(tmp_path)
+    queue = P.WorkQueue.create(tmp_path, items, cap)
+    real, chunks = T.TaskAgent.run_chunk, {"A": 0}
+
+    def slow_a(self, st, consts, **kw):  # A's second chunk waits until B asks for lanes
+        if threading.current_thread().name == "A":
+            chunks["A"] += 1
+            for _ in range(600):
+                if chunks["A"] != 2 or queue.wanted():
+                    break
+                time.sleep(0.05)
+        return real(self, st, consts, **kw)
+
+    monkeypatch.setattr(T.TaskAgent, "run_chunk", slow_a)
+    monkeypatch.setattr(P, "HAND_OVER_POLL_S", 0.0)
+    written = {}
+    a = threading.Thread(target=lambda: written.setdefault("A", P.run_pool(
+        CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_A.pkl", label="A")), name="A")
+    a.start()
+    for _ in range(600):  # until A holds every lane
+        if not R.read_json(tmp_path / P.WorkQueue.FILE)["items"]:
+            break
+        time.sleep(0.05)
+    written["B"] = P.run_pool(CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_B.pkl",
+                              label="B")
+    a.join()
+    n = len(items)
+    # B ran the half A handed over (and perhaps, once done with it, a part of what A had left)
+    assert len(written["B"]) >= n // 2 and len(written["A"]) >= 1 and len(written["A"]) + len(written["B"]) == n
+    _check(tmp_path, alone, seeds)
+    assert not list(tmp_path.glob("pool_*.pkl"))  # hand-over file and checkpoints gone
+    data = R.read_json(tmp_path / P.WorkQueue.FILE)
+    assert data["workers"] == {} and data["wanted"] == [] and data["items"] == []
+    # Alone, a worker with nothing to run does not wait.
+    t = time.perf_counter()
+    assert P.run_pool(CFG, queue, batch=2, progress=False) == [] and time.perf_counter() - t < 5
 
 
 def test_the_queue_hands_out_each_item_once_and_resume_items_only_when_asked(tmp_path):

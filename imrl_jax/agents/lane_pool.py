@@ -45,6 +45,7 @@ from imrl_jax.agents import tasks as T
 from imrl_jax.analysis import results as results_io
 
 NONE, FEW, MANY = "none", "few", "many"  # lane groups (`lane_group`)
+HAND_OVER_POLL_S = 1.0  # how often a worker with lanes looks whether another waits for some (`WorkQueue.wanted`)
 
 
 @dataclasses.dataclass(eq=False)  # compared by identity (`pending.remove`)
@@ -102,18 +103,91 @@ class WorkQueue:
         caps = list(self.capacities.values())
         return T.Capacity(*(max(c[i] for c in caps) for i in range(len(caps[0]))))
 
-    def claim(self, resume_ok: bool = True, group: str | None = None) -> dict | None:
-        """The first item left (skipping "resume" items unless `resume_ok`, and lanes of another group than
-        `group` when it is given), removed from the queue; None if none."""
+    # Hand-over at the end of a run (session 17): a worker whose queue and batch are empty while another still
+    # runs lanes asks for some (`wait_for_item`); the other, at its next chunk, writes half its batch to a pool
+    # checkpoint file and queues it as a "resume" item (`hand_over`). The queue's "workers" are the pids of the
+    # workers running, its "wanted" those waiting for lanes.
+
+    def register(self, name: str) -> None:
+        """`name` (this process) runs lanes of this queue until `unregister`."""
+        with self._locked():
+            data = results_io.read_json(self.folder / self.FILE)
+            data.setdefault("workers", {})[name] = os.getpid()
+            results_io.write_json(self.folder / self.FILE, data)
+
+    def unregister(self, name: str) -> None:
+        with self._locked():
+            data = results_io.read_json(self.folder / self.FILE)
+            data.get("workers", {}).pop(name, None)
+            data["wanted"] = [w for w in data.get("wanted", []) if w != name]
+            results_io.write_json(self.folder / self.FILE, data)
+
+    def wanted(self) -> bool:
+        """Whether a live worker waits for lanes and the queue has no item (one could take instead, or one
+        handed over to it already)."""
+        data = results_io.read_json(self.folder / self.FILE)
+        workers = data.get("workers", {})
+        return not data["items"] and any(_alive(workers.get(w)) for w in data.get("wanted", []))
+
+    def hand_over(self, item: dict) -> None:
+        """Queue `item` (the lanes a worker gives up) for the first waiting worker (its "to": no other claims it)."""
+        with self._locked():
+            data = results_io.read_json(self.folder / self.FILE)
+            workers = data.get("workers", {})
+            to = next((w for w in data.get("wanted", []) if _alive(workers.get(w))), None)
+            data["items"].append({**item, "to": to} if to is not None else item)
+            results_io.write_json(self.folder / self.FILE, data)
+
+    def wait_for_item(self, name: str, poll_s: float = 0.5) -> dict | None:
+        """For a worker with nothing left to run: the next item, waiting (and saying so in "wanted") while another
+        live worker of the queue still runs lanes it might hand over; None once no other worker runs any."""
+        while True:
+            with self._locked():
+                data = results_io.read_json(self.folder / self.FILE)
+                workers = data.get("workers", {})
+                wanted = [w for w in data.get("wanted", []) if w != name]
+                k = next((i for i, it in enumerate(data["items"]) if it.get("to", name) == name), None)
+                item = data["items"].pop(k) if k is not None else None
+                # Workers that wait themselves hand nothing over: with every other one waiting (or gone), stop.
+                others = any(_alive(pid) for w, pid in workers.items() if w != name and w not in wanted)
+                if item is None and others:
+                    wanted.append(name)
+                data["wanted"] = wanted
+                results_io.write_json(self.folder / self.FILE, data)
+            if item is not None or not others:
+                return item
+            time.sleep(poll_s)
+
+    def claim(self, resume_ok: bool = True, group: str | None = None, name: str | None = None) -> dict | None:
+        """The first item left (skipping "resume" items unless `resume_ok`, lanes of another group than `group`
+        when it is given, and items handed over to another worker than `name`), removed from the queue; None if
+        none."""
         with self._locked():
             data = results_io.read_json(self.folder / self.FILE)
             for i, item in enumerate(data["items"]):
                 other = group is not None and item["kind"] == "lane" and item.get("group", "") != group
+                other = other or item.get("to", name) != name
                 if (resume_ok or item["kind"] != "resume") and not other:
                     del data["items"][i]
                     results_io.write_json(self.folder / self.FILE, data)
                     return item
         return None
+
+
+def _alive(pid) -> bool:
+    """Whether process `pid` runs (a zombie, dead but not yet reaped by its parent, does not)."""
+    if pid is None:
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        return Path(f"/proc/{int(pid)}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def _host(tree):
@@ -260,74 +334,104 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
 
     carry = consts = None
     total_steps = 0
-    while True:
-        # Fill the free slots: waiting lanes first, then the next item of the queue, of the batch's group.
-        while len(slots) < batch:
-            group = group_of(slots[0]) if slots else None
-            waiting = next((ln for ln in pending if group is None or group_of(ln) == group), None)
-            if waiting is not None:
-                detach()
-                pending.remove(waiting)
-                slots.append(waiting)
-                continue
-            item = queue.claim(resume_ok=True, group=group)
-            if item is None:
-                break
-            if item["kind"] == "flat":
-                from imrl_jax.agents.flat import run_flat
-
-                detach()  # the batch waits on the host meanwhile
-                r = run_flat(flat_config, item["seeds"], progress=progress, checkpoint=item.get("checkpoint"))
-                r.save(item["folder"])
-                written.append(str(item["folder"]))
-            elif item["kind"] == "resume":
-                resume(Path(item["file"]))
-                if ckpt is not None:  # its lanes are in this pool's checkpoint before the file goes
+    asked = -HAND_OVER_POLL_S  # when this worker last looked whether another waits for lanes
+    queue.register(label)
+    try:
+        while True:
+            # Fill the free slots: waiting lanes first, then the next item of the queue, of the batch's group.
+            while len(slots) < batch:
+                group = group_of(slots[0]) if slots else None
+                waiting = next((ln for ln in pending if group is None or group_of(ln) == group), None)
+                if waiting is not None:
                     detach()
-                    write_ckpt()
-                Path(item["file"]).unlink(missing_ok=True)
-            else:
+                    pending.remove(waiting)
+                    slots.append(waiting)
+                    continue
+                item = queue.claim(resume_ok=True, group=group, name=label)
+                if item is None:
+                    if slots:
+                        break
+                    if ckpt is not None:  # it holds nothing now
+                        ckpt.unlink(missing_ok=True)
+                    item = queue.wait_for_item(label)  # lanes another worker hands over, or None once it is done
+                    if item is None:
+                        break
+                if item["kind"] == "flat":
+                    from imrl_jax.agents.flat import run_flat
+
+                    detach()  # the batch waits on the host meanwhile
+                    r = run_flat(flat_config, item["seeds"], progress=progress, checkpoint=item.get("checkpoint"))
+                    r.save(item["folder"])
+                    written.append(str(item["folder"]))
+                elif item["kind"] == "resume":
+                    resume(Path(item["file"]))
+                    if ckpt is not None:  # its lanes are in this pool's checkpoint before the file goes
+                        detach()
+                        write_ckpt()
+                    Path(item["file"]).unlink(missing_ok=True)
+                else:
+                    detach()
+                    slots.append(start(item))
+            if not slots:
+                break
+            cap = caps[group_of(slots[0])]
+            _, _, chunk = agent_for(cap)
+            if carry is None:
+                parts = [ln.parts for ln in slots]
+                # Every batch of a group has the group's node slots, whichever lanes it holds: one shape per batch
+                # size, compiled once for both workers (trimmed to the batch's lanes, the slots changed with them and
+                # each change compiled anew; the search looks at every node on ~1 step in 10 only, session 17).
+                consts = T.stack_skills(parts, config.n_valleys, cap)
+                carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots])
+            shape = (len(slots), int(consts.nodes.valid.shape[1]), cap.options)
+            tc = time.perf_counter()
+            carry = chunk(carry, consts)
+            counts = np.asarray(jax.device_get(carry.record.count))
+            dt = time.perf_counter() - tc
+            total_steps += config.chunk_steps
+            new = shape not in shapes_seen
+            shapes_seen.add(shape)
+            for ln in slots:
+                ln.steps += config.chunk_steps
+                ln.core_s += dt / len(slots)
+            done = (counts >= n_ep) | (np.array([ln.steps for ln in slots]) >= cap_steps)
+            if progress and (done.any() or new or total_steps % (50 * config.chunk_steps) == 0):
+                print(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}  node slots {shape[1]}  "
+                      f"option slots {shape[2]}  "
+                      f"episodes {counts.min()}..{counts.max()} of {n_ep}"
+                      + (f"  (compiled, {dt:.1f} s)" if new else ""), flush=True)
+            if done.any():
                 detach()
-                slots.append(start(item))
-        if not slots:
-            break
-        cap = caps[group_of(slots[0])]
-        _, _, chunk = agent_for(cap)
-        if carry is None:
-            parts = [ln.parts for ln in slots]
-            # Every batch of a group has the group's node slots, whichever lanes it holds: one shape per batch
-            # size, compiled once for both workers (trimmed to the batch's lanes, the slots changed with them and
-            # each change compiled anew; the search looks at every node on ~1 step in 10 only, session 17).
-            consts = T.stack_skills(parts, config.n_valleys, cap)
-            carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots])
-        shape = (len(slots), int(consts.nodes.valid.shape[1]), cap.options)
-        tc = time.perf_counter()
-        carry = chunk(carry, consts)
-        counts = np.asarray(jax.device_get(carry.record.count))
-        dt = time.perf_counter() - tc
-        total_steps += config.chunk_steps
-        new = shape not in shapes_seen
-        shapes_seen.add(shape)
-        for ln in slots:
-            ln.steps += config.chunk_steps
-            ln.core_s += dt / len(slots)
-        done = (counts >= n_ep) | (np.array([ln.steps for ln in slots]) >= cap_steps)
-        if progress and (done.any() or new or total_steps % (50 * config.chunk_steps) == 0):
-            print(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}  node slots {shape[1]}  "
-                  f"option slots {shape[2]}  "
-                  f"episodes {counts.min()}..{counts.max()} of {n_ep}" + (f"  (compiled, {dt:.1f} s)" if new else ""),
-                  flush=True)
-        if done.any():
-            detach()
-            for ln, d in zip(slots, done, strict=True):
-                if d:
-                    finish(ln)
-            slots = [ln for ln, d in zip(slots, done, strict=True) if not d]
-        if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s and slots:
-            if carry is not None:
-                to_host(carry)
-            write_ckpt()
-            saved = time.perf_counter()
+                for ln, d in zip(slots, done, strict=True):
+                    if d:
+                        finish(ln)
+                slots = [ln for ln, d in zip(slots, done, strict=True) if not d]
+            if len(slots) >= 2 and time.perf_counter() - asked >= HAND_OVER_POLL_S:
+                asked = time.perf_counter()
+                hand = queue.wanted()
+            else:
+                hand = False
+            if hand:
+                # Another worker has nothing left to run: it takes half of this batch, and the two cores share the
+                # end of the run. The lanes are in the hand-over file before they leave this worker's checkpoint,
+                # so an interruption in between runs them twice (the same numbers) rather than loses them.
+                detach()
+                give, slots = slots[1::2], slots[0::2]
+                path = queue.folder / f"pool_handoff_{uuid.uuid4().hex[:8]}.pkl"
+                results_io.write_checkpoint(path, {"signature": signature, "lanes": [
+                    (ln.item, ln.steps, ln.core_s, ln.state) for ln in give]})
+                queue.hand_over({"kind": "resume", "file": str(path)})
+                if ckpt is not None:
+                    write_ckpt()
+                if progress:
+                    print(f"[{label}] handed {len(give)} lanes over to a waiting worker ({path.name})", flush=True)
+            if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s and slots:
+                if carry is not None:
+                    to_host(carry)
+                write_ckpt()
+                saved = time.perf_counter()
+    finally:
+        queue.unregister(label)
     if ckpt is not None:
         ckpt.unlink(missing_ok=True)
     return written
