@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from imrl_jax.agents import lane_pool as LP
 from imrl_jax.agents import tasks as T
 from imrl_jax.agents.development import DevelopmentConfig, processes_for, run_or_load
 from imrl_jax.agents.flat import FlatConfig, run_flat
@@ -114,7 +115,8 @@ def main(argv=None):
                     help="pool: every setting's lanes through one full batch per process, a finished lane's slot "
                          "taken by the next lane (imrl_jax.agents.lane_pool); setting: the seeds of one setting per "
                          "call; all: all skill settings in one call")
-    ap.add_argument("--pool-batch", type=int, default=10, help="lanes per batch with --batch pool (default 10)")
+    ap.add_argument("--pool-batch", type=int, default=LP.POOL_BATCH,
+                    help=f"lanes per batch with --batch pool (default {LP.POOL_BATCH})")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat agent")
     ap.add_argument("--out", default="results/fig7")
     ap.add_argument("--dev-set", action="append", default=[], metavar="KEY=VALUE",
@@ -265,8 +267,6 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     their own (`lane_pool.lane_group`). Lanes held by the pool checkpoints of an interrupted run go on from there."""
     import shutil
     import tempfile
-
-    from imrl_jax.agents import lane_pool as LP
 
     groups: dict[str, list[str]] = {}  # per setting, its lanes' groups (`lane_pool.lane_group`)
     parts_of_group: dict[str, list] = {}

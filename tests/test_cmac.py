@@ -174,3 +174,34 @@ def test_update_with_the_callers_q_equals_update_that_reads_it(action_last):
         np.testing.assert_allclose(np.asarray(given), np.asarray(read), rtol=0, atol=1e-6)
         assert not np.array_equal(np.asarray(given), np.asarray(w))
         w = given
+
+
+@pytest.mark.parametrize("action_last", [False, True])
+def test_a_lanes_values_and_update_read_from_a_batch_of_lanes_equal_those_of_its_own_table(action_last):
+    """`lane=`: Q and the update's (index, delta) of lane i, read from the weights of every lane, equal those of
+    lane i's own table, bit for bit; one scatter of two lanes' deltas (and an out-of-range lane, dropped) equals
+    updating each lane alone; the other lanes are left untouched."""
+    lanes, n_actions = 4, 3
+    ps = [cmac.make(jax.random.key(10 + i), RES, T, n_codings=2, action_last=action_last) for i in range(lanes)]
+    rng = np.random.default_rng(4)
+    w = jnp.asarray(rng.normal(size=(lanes, *cmac.init_weights(ps[0], n_actions, 0.0).shape)).astype(np.float32))
+    s = jnp.asarray(rng.random((lanes, 4)).astype(np.float32))
+    for i in range(lanes):
+        np.testing.assert_array_equal(np.asarray(cmac.q_values(ps[i], w, s[i], 1, lane=i)),
+                                      np.asarray(cmac.q_values(ps[i], w[i], s[i], 1)))
+    offsets = jnp.stack([p.offsets for p in ps])
+    params = cmac.CMACParams(offsets, RES, T, action_last)  # the lanes' params stacked, as a vmapped state holds them
+
+    def at_delta(i, a, y):
+        p = jax.tree.map(lambda x: x[jnp.minimum(i, lanes - 1)], params)
+        return cmac.update_at(p, w, s[jnp.minimum(i, lanes - 1)], a, y, 0.5, 1, lane=i)
+
+    idx, acts, ys = jnp.array([2, 0, lanes]), jnp.array([1, 2, 0]), jnp.array([-3.0, 4.0, 9.0], jnp.float32)
+    at, delta = jax.vmap(at_delta)(idx, acts, ys)
+    at = tuple(a[:, None] if a.ndim == 1 else a for a in at)
+    got = np.asarray(w.at[at].add(delta[:, None], mode="drop"))
+    want = np.asarray(w).copy()
+    for i, a, y in [(2, 1, -3.0), (0, 2, 4.0)]:
+        want[i] = np.asarray(cmac.update(ps[i], w[i], s[i], a, y, 0.5, 1))
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(got[[1, 3]], np.asarray(w)[[1, 3]])

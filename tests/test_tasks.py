@@ -367,31 +367,36 @@ def test_vmap_gives_the_numbers_of_a_single_lane(two_lanes):
     np.testing.assert_array_equal(both.tasks[1], alone.tasks[0])
 
 
-@pytest.mark.parametrize("over, pairs", [([], ADJACENT), (["timeout_reset=true", "options.trace_lambda=0.9"], ADJACENT),
-                                         ([], [])])
-def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, monkeypatch):
+@pytest.mark.parametrize("over, pairs, few", [([], ADJACENT, 2), ([], ADJACENT, 1),
+                                              (["timeout_reset=true", "options.trace_lambda=0.9"], ADJACENT, 2),
+                                              ([], [], 2)])
+def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, few, monkeypatch):
     # The chunk skips the top level and the protocol on steps where no lane of the batch needs them; stepping each
     # lane alone with `agent_step` (which never skips) from the chunk's own variates must give the same state, bit
     # for bit. Episodes of 60 steps (a skill needs longer to leave its valley from rest, so they end by timeouts)
     # make the protocol run several times within the 400 steps. With 8 search candidates of the 64 nodes the
     # chunk's search looks locally on some steps and at every node on others; `agent_step` always at every node.
+    # The chunk runs the top level for the `few` lanes that need it apart from the others where there are no more
+    # (session 18), and for the whole batch where there are: the steps below have both.
     monkeypatch.setattr(T, "SEARCH_CANDIDATES", 8)
     monkeypatch.setattr(T, "SEARCH_MIN_NODES", 0)
     cfg = with_overrides(T.TaskConfig(n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400), over)
     # Without skills (pairs = []) every choice is a primitive: the top level works on every step of every lane.
     skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(3, skills=pairs), i, cfg) for i in range(3)])
-    agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]))
-    assert (agent.n_options > 1) == bool(pairs)
+    agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]), few_lanes=few)
+    assert (agent.n_options > 1) == bool(pairs) and agent.few_lanes == (few if pairs else 0)
     st0 = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(3)]), skills)
     # Lanes whose episodes end on different steps, so that on some steps one lane needs the top level and another not.
     st0 = st0.replace(env_state=st0.env_state.replace(time=jnp.asarray([0, 17, 41], jnp.int32)))
     batch = agent.run_chunk(st0, skills)
     step = jax.jit(agent.agent_step)
+    need = np.zeros((3, cfg.chunk_steps), bool)  # lanes that choose on each step
     for lane in range(3):
         st, one = jax.tree.map(lambda x, i=lane: x[i], (st0, skills))
         key, us = T.chunk_variates(st.key, cfg.chunk_steps, agent.n_uniforms)
         st = st.replace(key=key)
-        for u in us:
+        for t, u in enumerate(us):
+            need[lane, t] = bool(st.need_choice)
             st = step(st, one, u)
         for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(jax.tree.map(lambda x, i=lane: x[i], batch)),
                         strict=True):
@@ -399,12 +404,18 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, monke
         assert int(st.record.count) >= 3  # the protocol ran
     changed = np.asarray(batch.top_w) != np.asarray(st0.top_w)
     assert changed.any()  # the top level learned
+    counts = set(need.sum(0).tolist())
+    if pairs:  # steps on which no lane, few lanes and every lane chose
+        assert {0, 3} <= counts and counts & set(range(1, few + 1))
+    else:  # without skills every lane chooses on every step
+        assert counts == {3}
 
 
 def test_the_batch_search_gives_the_full_searchs_answer_inside_and_outside_the_radius():
     """`TaskAgent.search_batch` on 3 lanes of 150 random nodes (K = 8): states near each lane's anchor (every lane
-    inside its radius: the local branch) and the same with one lane far off (the full branch) give the answer of
-    numpy's brute force, node and cluster."""
+    inside its radius: the local branch), the same with one lane far off (that lane searches every node, the
+    others locally) and every lane far off (the full branch) give the answer of numpy's brute force, node and
+    cluster."""
     from imrl_jax.learn import options as opt
 
     rng = np.random.default_rng(8)
@@ -425,15 +436,17 @@ def test_the_batch_search_gives_the_full_searchs_answer_inside_and_outside_the_r
     for t in range(60):
         anchor = np.array([rng.choice(np.flatnonzero(v)) for _, v, _ in raw], np.int32)
         s = np.stack([raw[i][0][anchor[i]] for i in range(3)]) + rng.normal(0, 0.003, (3, 4)).astype(np.float32)
-        if t % 2:
+        if t % 4 == 1:
             s[t % 3] = rng.random(4)  # one lane far from its anchor
+        if t % 4 == 3:
+            s = rng.random((3, 4)).astype(np.float32)  # every lane far off
         ins = np.asarray(inside(fn, jnp.asarray(anchor), jnp.asarray(s)))
-        seen.add(bool(ins.all()))
+        seen.add(int((~ins).sum()))
         cl, node = search(fn, jnp.asarray(s), jnp.asarray(anchor))
         for i, (nodes, valid, cluster) in enumerate(raw):
             d2 = np.where(valid, ((nodes.astype(np.float64) - s[i]) ** 2).sum(1), np.inf)
             assert int(node[i]) == int(np.argmin(d2)) and int(cl[i]) == int(cluster[int(node[i])])
-    assert seen == {True, False}  # both branches ran
+    assert {0, 1, 3} <= seen  # every lane inside (local), one outside (it alone searches every node), all outside
     # stack_skills gives candidates only where the node capacity exceeds SEARCH_MIN_NODES.
     cfg = T.TaskConfig()
     parts = [T.skills_from_snapshot(handmade_snapshot(1), 0, cfg)]

@@ -8,7 +8,7 @@ A lane's numbers do not depend on the batch it runs in nor on the batch's capaci
 so each setting's results are those of `run_tasks_batch` on its own, bit for bit.
 
     queue = WorkQueue.create(folder, [*lane_items(label, snapshot, seeds, folder / label), ...], capacity)
-    run_pool(config, queue, batch=10, checkpoint=...)      # each worker process (`pool_worker`)
+    run_pool(config, queue, batch=20, checkpoint=...)      # each worker process (`pool_worker`)
     collect(config, label, seeds, folder / label)          # the parent, once the workers are done
 
 A finished lane is written at once (`<setting folder>/lane_<k>.npz`). With `checkpoint`, the lanes a worker holds
@@ -45,6 +45,10 @@ from imrl_jax.agents import tasks as T
 from imrl_jax.analysis import results as results_io
 
 NONE, FEW, MANY = "none", "few", "many"  # lane groups (`lane_group`)
+# Lanes per batch. Since the top level and the full search work apart for the few lanes that need them
+# (`tasks.FEW_LANES`), a lane-step costs less in a larger batch: 1.32 µs at 10 lanes, 1.17 at 15, 1.12 at 20
+# (session 18; 1.42, 1.44 and 1.38 before).
+POOL_BATCH = 20
 HAND_OVER_POLL_S = 1.0  # how often a worker with lanes looks whether another waits for some (`WorkQueue.wanted`)
 
 
@@ -249,7 +253,7 @@ def collect(config: T.TaskConfig, label: str, seeds: Sequence[int], folder: str 
     return res
 
 
-def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: bool = True,
+def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, progress: bool = True,
              checkpoint: str | Path | None = None, checkpoint_every_s: float = 300.0, flat_config=None,
              label: str = "pool") -> list[str]:
     """Claim items from `queue` and run them until it is empty: lanes through a batch of `batch` (a finished lane
@@ -437,7 +441,8 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = 10, progress: 
     return written
 
 
-def pool_worker(queue_folder: str, config: T.TaskConfig, flat_config=None, batch: int = 10, progress: bool = True,
+def pool_worker(queue_folder: str, config: T.TaskConfig, flat_config=None, batch: int = POOL_BATCH,
+                progress: bool = True,
                 checkpoint_every_s: float = 300.0, cache_dir: str | None = None) -> list[str]:
     """A worker process of `imrl_jax.runtime.map_on_cores`: `run_pool` on the shared queue, with a checkpoint file
     of its own in the queue's folder. `cache_dir`: a JAX compilation cache the workers share (same shapes, one

@@ -613,10 +613,21 @@ class TaskState:
     trace: traces.Trace | None = None  # the running skill's eligibility trace, only with options.trace_lambda > 0
 
 
+# Lanes of a batch whose top-level work (a choice, an update) and full nearest-node search a step does apart from the
+# rest (`TaskAgent.few_lanes`; 0: for the whole batch whenever one lane needs it). In Figure 7 the top level works on
+# ~1 step in 4 of a 10-lane batch, and then for 1.1 lanes on average (docs/tasks.md, session 18).
+FEW_LANES = 2
+
+
+def _lane(tree, i):
+    """Lane i of a batch's pytree (leading lane axis): one gather per leaf (XLA drops those not used)."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
 class TaskAgent:
     """Device side of the skill agent for one config and one option capacity O; all methods are pure."""
 
-    def __init__(self, config: TaskConfig, n_options: int):
+    def __init__(self, config: TaskConfig, n_options: int, few_lanes: int = FEW_LANES):
         self.config = config
         self.env = MultiValley(config.n_valleys)
         self.params = config.env
@@ -627,6 +638,12 @@ class TaskAgent:
         # is a primitive action, and a step needs neither the skills' values nor c(s') (docs/tasks.md, session
         # 17: the lanes without skills batch apart with this capacity).
         self.skill_free = self.n_options == 1
+        # A batch step runs the top level, and the search over every node, for the lanes that need them apart from
+        # the others where at most `few_lanes` do (docs/tasks.md, session 18). Without skills every lane chooses
+        # on every step, so there is nothing to set apart.
+        if int(few_lanes) != few_lanes or few_lanes < 0:
+            raise ValueError(f"few_lanes must be a non-negative integer, got {few_lanes!r}")
+        self.few_lanes = 0 if self.skill_free else int(few_lanes)
         self._chunk = jax.jit(self._scan_chunk)
         # Donating the lane state lets XLA update the value tables in place; otherwise every call copies them
         # (~100 MB for 10 lanes) into fresh pages (docs/tasks.md, session 12).
@@ -752,16 +769,99 @@ class TaskAgent:
 
     def search_batch(self, nodes: options.FrozenNodes, s: jax.Array, anchor: jax.Array):
         """(cluster, node) nearest to each lane's s (lane axis first), the answer of `options.nearest_node_frozen`.
-        Where every lane's s is within the safe radius of its anchor (the node found last), the search looks at
-        the anchor's K candidates only; otherwise (one batch step in ~10 in Figure 7, and always without
-        candidates, `n_near` 0) at every node."""
+        A lane whose s is within the safe radius of its anchor (the node found last) needs to look at the anchor's
+        K candidates only (`options.nearest_near`), the others at every node: the batch searches every node for
+        those lanes alone where they are at most `few_lanes`, for every lane where more (on ~1 step in 10 some lane
+        of 10 is outside, in Figure 7, and then mostly one), and always without candidates (`n_near` 0)."""
         full = jax.vmap(options.nearest_node_frozen)
         if nodes.n_near == 0:
             return full(nodes, s)
         rows = jax.vmap(options.near_row)(nodes, anchor)
         inside = jax.vmap(options.near_inside)(nodes, rows, s)
-        return jax.lax.cond(jnp.all(inside), lambda: jax.vmap(options.nearest_near)(nodes, rows, s),
-                            lambda: full(nodes, s))
+
+        def local(*_):
+            return jax.vmap(options.nearest_near)(nodes, rows, s)
+
+        def few(idx, *_):
+            cluster, node = local()
+            fc, fn = jax.vmap(lambda i: options.nearest_node_frozen(_lane(nodes, i), s[i]))(idx)
+            return cluster.at[idx].set(fc, mode="drop"), node.at[idx].set(fn, mode="drop")
+
+        return self._by_count(~inside, local, few, lambda *_: full(nodes, s))
+
+    def _first_lanes(self, mask: jax.Array) -> jax.Array:
+        """(few_lanes,) int32: the first `few_lanes` lanes where `mask` (L,) holds, in order, then L (out of range:
+        a gather there clamps to the last lane and a scatter with mode="drop" leaves it out)."""
+        n = mask.shape[0]
+        lane = jnp.arange(n, dtype=jnp.int32)
+        out = []
+        for _ in range(self.few_lanes):
+            i = jnp.argmax(mask).astype(jnp.int32)
+            out.append(jnp.where(mask[i], i, jnp.int32(n)))
+            mask = mask & (lane != i)
+        return jnp.stack(out)
+
+    def _by_count(self, mask: jax.Array, none: Callable, few: Callable, full: Callable, *operands):
+        """none(*operands) where no lane of `mask` (L,) holds, few(`_first_lanes(mask)`, *operands) where at most
+        `few_lanes` do, full(*operands) otherwise: three forms of one answer, at the cost of the lanes they work
+        on. For small answers: a table in them would be copied on every step (`_update_by_count`)."""
+        n = jnp.sum(mask)
+        if self.few_lanes == 0 or mask.shape[0] <= self.few_lanes:
+            return jax.lax.cond(n > 0, full, none, *operands)
+        return jax.lax.cond(
+            n == 0, none,
+            lambda *ops: jax.lax.cond(n <= self.few_lanes, lambda *o: few(self._first_lanes(mask), *o), full, *ops),
+            *operands)
+
+    def _update_by_count(self, mask: jax.Array, table: jax.Array, few: Callable, full: Callable, *operands):
+        """`table` updated by few(`_first_lanes(mask)`, table, *operands) where 1 to `few_lanes` lanes of `mask`
+        hold, by full(table, *operands) where more, and as it is where none. Two conditionals in a row, each of
+        which either updates the table or passes it on: XLA then updates it in place, where one conditional of
+        three branches, or two nested, made it copy the table on every step (session 18)."""
+        n = jnp.sum(mask)
+
+        def keep(t, *_):
+            return t
+
+        if self.few_lanes == 0 or mask.shape[0] <= self.few_lanes:
+            return jax.lax.cond(n > 0, full, keep, table, *operands)
+        table = jax.lax.cond((n > 0) & (n <= self.few_lanes), lambda t, *o: few(self._first_lanes(mask), t, *o),
+                             keep, table, *operands)
+        return jax.lax.cond(n > self.few_lanes, full, keep, table, *operands)
+
+    def _choose_few(self, st: TaskState, skills: Skills, u_choice: jax.Array, idx: jax.Array) -> TaskState:
+        """`_choose` of a batch (lane axis first) where only lanes `idx` (`_first_lanes`) need a choice: their
+        top-level values are read from the batch's table, which is not copied."""
+        eps = self.config.qlearning.epsilon
+
+        def one(i):
+            avail = self.choices_available(_lane(skills.table, i), st.cluster[i], skills.cut_off[i])
+            q_top = cmac.q_values(_lane(st.top_cmac, i), st.top_w, st.s[i], st.env_state.task[i], lane=i)
+            return qlearning.epsilon_greedy_u2(u_choice[i], q_top, eps, avail)
+
+        def put(x, v):
+            return x.at[idx].set(v, mode="drop")
+
+        start = jax.tree.map(lambda x: jnp.broadcast_to(x, idx.shape), qlearning.smdp_start())
+        return st.replace(choice=put(st.choice, jax.vmap(one)(idx)), s_start=put(st.s_start, st.s[idx]),
+                          smdp=jax.tree.map(put, st.smdp, start))
+
+    def _top_few(self, st: TaskState, skills: Skills, idx: jax.Array, s_next, terminated, cluster_next,
+                 task) -> jax.Array:
+        """`_top_update` of a batch where only lanes `idx` (`_first_lanes`) ended their choice: their SMDP targets
+        from the batch's table, and one scatter of their deltas into it."""
+        q = self.config.qlearning
+
+        def one(i):
+            avail_next = self.choices_available(_lane(skills.table, i), cluster_next[i], skills.cut_off[i])
+            tc = _lane(st.top_cmac, i)
+            q_next = cmac.q_values(tc, st.top_w, s_next[i], task[i], lane=i)
+            y = qlearning.smdp_target(_lane(st.smdp, i), q_next, terminated[i], avail_next)
+            return cmac.update_at(tc, st.top_w, st.s_start[i], st.choice[i], y, q.lr, task[i], lane=i)
+
+        at, delta = jax.vmap(one)(idx)  # at[0] is idx itself: lanes out of range are dropped below
+        at = tuple(a[:, None] if a.ndim == 1 else a for a in at)
+        return st.top_w.at[at].add(delta[:, None], mode="drop")
 
     def _learn(self, st: TaskState, skills: Skills, action, q_opt, stepped: EnvState, env_state: EnvState,
                record: EpisodeRecord, reward, terminated, truncated, found=None):
@@ -843,7 +943,13 @@ class TaskAgent:
 
         def body(st, u):
             u_choice, u_act = self._split_u(u)
-            st = jax.lax.cond(jnp.any(st.need_choice), lambda s: choose(s, skills, u_choice), lambda s: s, st)
+            def chosen(s):  # what a choice changes (the tables stay out of the conditional's answer)
+                return s.choice, s.s_start, s.smdp
+
+            choice, s_start, smdp = self._by_count(
+                st.need_choice, chosen, lambda idx, s: chosen(self._choose_few(s, skills, u_choice, idx)),
+                lambda s: chosen(choose(s, skills, u_choice)), st)
+            st = st.replace(choice=choice, s_start=s_start, smdp=smdp)
             action, q_opt, stepped, reward, terminated, truncated = move(st, skills, u_act)
             env_state, record = jax.lax.cond(jnp.any(terminated | truncated),
                                              lambda: protocol(st, stepped, terminated, truncated, u_act),
@@ -853,9 +959,14 @@ class TaskAgent:
                       self.search_batch(skills.nodes, states[1], st.node))
             st, ended, s_next, terminated, cluster_next, task = learn(st, skills, action, q_opt, stepped, env_state,
                                                                       record, reward, terminated, truncated, found)
-            top_w = jax.lax.cond(jnp.any(ended),
-                                 lambda s: top(s, skills, ended, s_next, terminated, cluster_next, task),
-                                 lambda s: s.top_w, st)
+            def top_few(idx, w, s):
+                return self._top_few(s.replace(top_w=w), skills, idx, s_next, terminated, cluster_next, task)
+
+            def top_all(w, s):
+                return top(s.replace(top_w=w), skills, ended, s_next, terminated, cluster_next, task)
+
+            # The rest of the lane state goes in without the table, which the conditionals update in place.
+            top_w = self._update_by_count(ended, st.top_w, top_few, top_all, st.replace(top_w=None))
             return st.replace(top_w=top_w), None
 
         return scan_in_blocks(body, st, self.config.chunk_steps, self.n_uniforms)

@@ -114,11 +114,14 @@ def tile_indices(params: CMACParams, state: jax.Array, coding: jax.Array | int =
     return per_dim @ jnp.asarray(params.strides, jnp.int32)
 
 
-def q_values(params: CMACParams, weights: jax.Array, state: jax.Array, coding: jax.Array | int = 0) -> jax.Array:
-    """Q(state, ·) of `coding`: (n_actions,)."""
+def q_values(params: CMACParams, weights: jax.Array, state: jax.Array, coding: jax.Array | int = 0,
+             lane: jax.Array | int | None = None) -> jax.Array:
+    """Q(state, ·) of `coding`: (n_actions,). lane: `weights` are those of many lanes (a leading lane axis) and
+    `params` lane `lane`'s; Q is read from that lane's weights with the one gather (no copy of its table)."""
     idx = tile_indices(params, state, coding)
     # One gather of n_tilings x n_actions weights (indexing weights[coding] first would copy the whole coding).
-    active = weights[weight_index(params, coding, slice(None), jnp.arange(params.n_tilings), idx)]  # (tilings, A)
+    at = weight_index(params, coding, slice(None), jnp.arange(params.n_tilings), idx)
+    active = weights[at if lane is None else (lane, *at)]  # (tilings, A)
     return active.sum(axis=0)
 
 
@@ -138,14 +141,26 @@ def update(
     q: Q(state, action) as `q_values(params, weights, state, coding)[action]` gave it, when the caller has it
     (saves a gather in a hot loop; it must be of these weights).
     """
+    at, delta = update_at(params, weights, state, action, target, lr, coding, q)
+    # Each tiling has exactly one active tile, so the scattered indices never collide.
+    return weights.at[at].add(delta)
+
+
+def update_at(params: CMACParams, weights: jax.Array, state: jax.Array, action: jax.Array | int,
+              target: jax.Array | float, lr: jax.Array | float, coding: jax.Array | int = 0,
+              q: jax.Array | None = None, lane: jax.Array | int | None = None) -> tuple[tuple, jax.Array]:
+    """`update` as (index, delta): the active weights of (coding, action), one per tiling, and the () amount each
+    moves, so that `weights.at[index].add(delta)` is `update`. lane: as in `q_values` (the index then starts with
+    it). A caller that updates a few lanes of a batch gathers with `lane` under `vmap` and scatters once."""
     idx = tile_indices(params, state, coding)
     tilings = jnp.arange(params.n_tilings)
     at = weight_index(params, coding, action, tilings, idx)
+    if lane is not None:
+        at = (lane, *at)
     if q is None:
         q = weights[at].sum()
     delta = jnp.asarray(lr, jnp.float32) * (jnp.asarray(target, jnp.float32) - q) / params.n_tilings
-    # Each tiling has exactly one active tile, so the scattered indices never collide.
-    return weights.at[at].add(delta)
+    return at, delta
 
 
 def q_values_all(params: CMACParams, weights: jax.Array, state: jax.Array) -> jax.Array:
