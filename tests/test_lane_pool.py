@@ -147,6 +147,25 @@ def test_the_pool_gives_each_setting_what_it_gives_alone(tmp_path):
         P.run_pool(CFG, queue, batch=0)
 
 
+def test_batch_rows_keeps_copies_where_they_cost_less_than_a_compile():
+    # 4 of 10 rows left at 1 µs per row-step: 4 copies for 10⁶ steps cost 4 s, for 10⁷ steps 40 s (compile: 6 s)
+    assert P.batch_rows(6, 10, 1e6, 1e-6, False, 6.0) == 10
+    assert P.batch_rows(6, 10, 1e7, 1e-6, False, 6.0) == 6
+    assert P.batch_rows(6, 10, 1e6, 1e-6, True, 6.0) == 6  # that size is compiled already
+    assert P.batch_rows(12, 10, 1e6, 1e-6, False, 6.0) == 12  # the batch grows
+    assert P.batch_rows(3, 0, 1e6, 1e-6, False, 6.0) == 3  # the first batch
+
+
+def test_a_batch_that_keeps_copies_of_a_lane_gives_each_setting_what_it_gives_alone(tmp_path, monkeypatch, capsys):
+    # A compile that costs more than any copy: every batch that loses a lane keeps its rows, with copies.
+    monkeypatch.setattr(P, "COMPILE_S", 1e9)
+    items, cap, alone, seeds = _settings(tmp_path)
+    queue = P.WorkQueue.create(tmp_path, items, cap)
+    P.run_pool(CFG, queue, batch=3, progress=True)
+    _check(tmp_path, alone, seeds)
+    assert "(+1 copies)" in capsys.readouterr().out
+
+
 def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     items, cap, alone, seeds = _settings(tmp_path)
     real, calls = T.TaskAgent.run_chunk, []

@@ -50,6 +50,21 @@ NONE, FEW, MANY = "none", "few", "many"  # lane groups (`lane_group`)
 # (session 18; 1.42, 1.44 and 1.38 before).
 POOL_BATCH = 20
 HAND_OVER_POLL_S = 1.0  # how often a worker with lanes looks whether another waits for some (`WorkQueue.wanted`)
+# What compiling the chunk for a new batch size costs, s (session 18: 4–8 s for the figure's lanes with skills): a
+# batch that loses lanes keeps its size, with copies of a lane in their rows, where running those copies to the end
+# of its lanes would cost less (`batch_rows`).
+COMPILE_S = 6.0
+
+
+def batch_rows(live: int, rows: int, remaining_steps: float, lane_step_s: float, compiled: bool,
+               compile_s: float = COMPILE_S) -> int:
+    """Rows of a batch whose `live` lanes ran in `rows` rows: `rows` (padded with copies of a lane) where running
+    the rows − live copies for `remaining_steps` more steps, at `lane_step_s` seconds per lane-step, costs less
+    than compiling the chunk for `live` rows anew; else `live` (also where that size is compiled already, or the
+    batch grows)."""
+    if live >= rows or compiled:
+        return live
+    return rows if (rows - live) * lane_step_s * remaining_steps < compile_s else live
 
 
 @dataclasses.dataclass(eq=False)  # compared by identity (`pending.remove`)
@@ -59,6 +74,7 @@ class _Lane:
     state: Any = None  # the lane's TaskState as host arrays while it is out of the batch; None before it starts
     steps: int = 0
     core_s: float = 0.0  # its share of the chunks' wall time (a chunk's time over the lanes in it)
+    count: int = 0  # episodes done, as of the last chunk
 
 
 class WorkQueue:
@@ -285,6 +301,7 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
     written: list[str] = []
     t0 = saved = time.perf_counter()
     shapes_seen: set = set()
+    sizes_seen: set = set()  # (rows, group) compiled by this worker
     snapshots: dict[str, dict] = {}
 
     def parts_of(item: dict) -> tuple:
@@ -337,6 +354,8 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
             carry = None
 
     carry = consts = None
+    rows, lane_step_s = 0, 0.0  # the last batch's rows (lanes and copies) and its cost per row-step, s
+    last_group = None
     total_steps = 0
     asked = -HAND_OVER_POLL_S  # when this worker last looked whether another waits for lanes
     queue.register(label)
@@ -381,26 +400,41 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
             cap = caps[group_of(slots[0])]
             _, _, chunk = agent_for(cap)
             if carry is None:
-                parts = [ln.parts for ln in slots]
+                # Lanes that left without a successor: their rows run on as copies of the first lane (whose numbers
+                # they do not change) until the next lane ends, where that costs less than a compile, and the batch
+                # decides again then. A lane's steps left: its episodes left at its mean episode length so far (an
+                # overestimate, as episodes get shorter).
+                left = [min((n_ep - ln.count) * ln.steps / max(ln.count, 1), cap_steps - ln.steps) for ln in slots]
+                if group_of(slots[0]) != last_group:  # another group's chunk compiles anyway
+                    rows, last_group = 0, group_of(slots[0])
+                rows = batch_rows(len(slots), rows, min(left), lane_step_s,
+                                  (len(slots), last_group) in sizes_seen, COMPILE_S)
+                copies = rows - len(slots)
+                parts = [ln.parts for ln in slots] + [slots[0].parts] * copies
                 # Every batch of a group has the group's node slots, whichever lanes it holds: one shape per batch
                 # size, compiled once for both workers (trimmed to the batch's lanes, the slots changed with them and
                 # each change compiled anew; the search looks at every node on ~1 step in 10 only, session 17).
                 consts = T.stack_skills(parts, config.n_valleys, cap)
-                carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots])
-            shape = (len(slots), int(consts.nodes.valid.shape[1]), cap.options)
+                carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots + [slots[0]] * copies])
+            shape = (rows, int(consts.nodes.valid.shape[1]), cap.options)
             tc = time.perf_counter()
             carry = chunk(carry, consts)
-            counts = np.asarray(jax.device_get(carry.record.count))
+            counts = np.asarray(jax.device_get(carry.record.count))[: len(slots)]  # the copies' rows aside
             dt = time.perf_counter() - tc
             total_steps += config.chunk_steps
             new = shape not in shapes_seen
             shapes_seen.add(shape)
-            for ln in slots:
+            sizes_seen.add((rows, group_of(slots[0])))
+            if not new:
+                lane_step_s = dt / (rows * config.chunk_steps)
+            for ln, c in zip(slots, counts, strict=True):
                 ln.steps += config.chunk_steps
                 ln.core_s += dt / len(slots)
+                ln.count = int(c)
             done = (counts >= n_ep) | (np.array([ln.steps for ln in slots]) >= cap_steps)
             if progress and (done.any() or new or total_steps % (50 * config.chunk_steps) == 0):
-                print(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}  node slots {shape[1]}  "
+                print(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}"
+                      + (f" (+{rows - len(slots)} copies)" if rows > len(slots) else "") + f"  node slots {shape[1]}  "
                       f"option slots {shape[2]}  "
                       f"episodes {counts.min()}..{counts.max()} of {n_ep}"
                       + (f"  (compiled, {dt:.1f} s)" if new else ""), flush=True)
