@@ -584,6 +584,9 @@ def test_bad_input_is_named(tmp_path):
         T.run_tasks(SMALL, {"option_w": snap["option_w"]}, seeds=[0], progress=False)
     with pytest.raises(ValueError, match="n_episodes"):
         T.TaskConfig(n_episodes=0)
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="few_lanes"):
+            T.TaskAgent(SMALL, 3, few_lanes=bad)
 
 
 def test_from_a_development_snapshot(tmp_path):

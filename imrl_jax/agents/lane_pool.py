@@ -51,8 +51,8 @@ NONE, FEW, MANY = "none", "few", "many"  # lane groups (`lane_group`)
 POOL_BATCH = 20
 HAND_OVER_POLL_S = 1.0  # how often a worker with lanes looks whether another waits for some (`WorkQueue.wanted`)
 # What compiling the chunk for a new batch size costs, s (session 18: 4–8 s for the figure's lanes with skills): a
-# batch that loses lanes keeps its size, with copies of a lane in their rows, where running those copies to the end
-# of its lanes would cost less (`batch_rows`).
+# batch that loses lanes keeps its size, with copies of a lane in their rows, where running those copies until its
+# next lane ends would cost less (`batch_rows`).
 COMPILE_S = 6.0
 
 

@@ -936,13 +936,15 @@ class TaskAgent:
     def _scan_chunk(self, st: TaskState, skills: Skills) -> TaskState:
         """A chunk of steps of a batch of lanes (leading axis). The scan runs over the batch, not one lane: the
         top level's work (a choice, an update) and the protocol are skipped on a step where no lane of the batch
-        needs them, which with skills running for tens of steps and episodes for thousands is most steps (the
-        result is the same as stepping every lane, bit for bit: tested). The variates: `scan_in_blocks`."""
+        needs them, which with skills running for tens of steps and episodes for thousands is most steps, and the
+        top level works for those lanes alone where they are at most `few_lanes` (the result is the same as
+        stepping every lane, bit for bit: tested). The variates: `scan_in_blocks`."""
         choose, move, learn = jax.vmap(self._choose), jax.vmap(self._move), jax.vmap(self._learn)
         protocol, top, after = jax.vmap(self._protocol), jax.vmap(self._top_update), jax.vmap(self._after)
 
         def body(st, u):
             u_choice, u_act = self._split_u(u)
+
             def chosen(s):  # what a choice changes (the tables stay out of the conditional's answer)
                 return s.choice, s.s_start, s.smdp
 
@@ -959,6 +961,7 @@ class TaskAgent:
                       self.search_batch(skills.nodes, states[1], st.node))
             st, ended, s_next, terminated, cluster_next, task = learn(st, skills, action, q_opt, stepped, env_state,
                                                                       record, reward, terminated, truncated, found)
+
             def top_few(idx, w, s):
                 return self._top_few(s.replace(top_w=w), skills, idx, s_next, terminated, cluster_next, task)
 
