@@ -301,7 +301,6 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
     written: list[str] = []
     t0 = saved = time.perf_counter()
     shapes_seen: set = set()
-    sizes_seen: set = set()  # (rows, group) compiled by this worker
     snapshots: dict[str, dict] = {}
 
     def parts_of(item: dict) -> tuple:
@@ -408,7 +407,7 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
                 if group_of(slots[0]) != last_group:  # another group's chunk compiles anyway
                     rows, last_group = 0, group_of(slots[0])
                 rows = batch_rows(len(slots), rows, min(left), lane_step_s,
-                                  (len(slots), last_group) in sizes_seen, COMPILE_S)
+                                  (len(slots), cap.nodes, cap.options) in shapes_seen, COMPILE_S)
                 copies = rows - len(slots)
                 parts = [ln.parts for ln in slots] + [slots[0].parts] * copies
                 # Every batch of a group has the group's node slots, whichever lanes it holds: one shape per batch
@@ -424,7 +423,6 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
             total_steps += config.chunk_steps
             new = shape not in shapes_seen
             shapes_seen.add(shape)
-            sizes_seen.add((rows, group_of(slots[0])))
             if not new:
                 lane_step_s = dt / (rows * config.chunk_steps)
             for ln, c in zip(slots, counts, strict=True):
