@@ -55,3 +55,23 @@ def sq_dist(points: jax.Array, x: jax.Array) -> jax.Array:
     separate, slower kernel (measured ~2x on the novelty memory's observe). The fixed order also makes a cached
     distance and a recomputed one agree exactly (IFIGE relies on that)."""
     return sum((points[k] - x[k]) ** 2 for k in range(points.shape[0]))
+
+
+def min_last(x: jax.Array) -> jax.Array:
+    """`jnp.min(x, axis=-1)`, the same answer (NaN propagates), as a halving tree of elementwise minima over the
+    last axis (padded with +inf to a power of two). XLA's CPU backend splits a reduction of more than 32 elements
+    into a `reduce-window` of 32 and a second reduce, two kernels that are not vectorised; the tree fuses into one
+    loop with its inputs. For short rows (the 64 candidates of the nearest-node search: docs/tasks.md, session 19).
+    """
+    x = jnp.asarray(x)
+    n = x.shape[-1]
+    if n == 0:
+        raise ValueError("min_last of an empty axis")
+    width = 1 << (n - 1).bit_length()
+    if width != n:
+        fill = jnp.inf if jnp.issubdtype(x.dtype, jnp.floating) else jnp.iinfo(x.dtype).max
+        x = jnp.concatenate([x, jnp.full(x.shape[:-1] + (width - n,), fill, x.dtype)], axis=-1)
+    while width > 1:
+        width //= 2
+        x = jnp.minimum(x[..., :width], x[..., width:])
+    return x[..., 0]

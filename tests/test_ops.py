@@ -40,3 +40,23 @@ def test_sq_dist_matches_numpy_for_feature_major_points():
     x = rng.random(4).astype(np.float32)
     want = ((pts - x[:, None, None]) ** 2).sum(axis=0)
     np.testing.assert_allclose(np.asarray(ops.sq_dist(jnp.asarray(pts), jnp.asarray(x))), want, rtol=1e-6)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 31, 32, 33, 64, 100])
+def test_min_last_is_jnp_min_for_any_length_with_infs_and_nans(n):
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(6, n)).astype(np.float32)
+    x[1, rng.integers(n)] = np.inf
+    x[2] = np.inf
+    x[3, rng.integers(n)] = np.nan
+    x[4, rng.integers(n)] = -np.inf
+    x[5] = np.round(x[5])  # ties
+    got = np.asarray(ops.min_last(jnp.asarray(x)))
+    np.testing.assert_array_equal(got, np.min(x, axis=-1))  # numpy's min propagates NaN too
+    ints = rng.integers(-50, 50, size=(3, n)).astype(np.int32)
+    np.testing.assert_array_equal(np.asarray(ops.min_last(jnp.asarray(ints))), ints.min(-1))
+
+
+def test_min_last_refuses_an_empty_axis():
+    with pytest.raises(ValueError, match="empty"):
+        ops.min_last(jnp.zeros((3, 0)))

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import struct
 
 from imrl_jax.agents import tasks as T
 from imrl_jax.agents.development import DevelopmentConfig, OGAHCConfig, run_development
@@ -383,6 +384,9 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, few, 
     cfg = with_overrides(T.TaskConfig(n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400), over)
     # Without skills (pairs = []) every choice is a primitive: the top level works on every step of every lane.
     skills = T.stack_skills([T.skills_from_snapshot(handmade_snapshot(3, skills=pairs), i, cfg) for i in range(3)])
+    # Skill values off the fixed point of their updates (the fresh −100 is one for γ 0.99), so the skills learn.
+    noise = jax.random.uniform(jax.random.PRNGKey(7), skills.option_w.shape, minval=-1.0, maxval=1.0)
+    skills = skills.replace(option_w=skills.option_w + noise)
     agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]), few_lanes=few)
     assert (agent.n_options > 1) == bool(pairs) and agent.few_lanes == (few if pairs else 0)
     st0 = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(3)]), skills)
@@ -404,11 +408,58 @@ def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, few, 
         assert int(st.record.count) >= 3  # the protocol ran
     changed = np.asarray(batch.top_w) != np.asarray(st0.top_w)
     assert changed.any()  # the top level learned
+    if pairs:  # and the skills
+        assert (np.asarray(batch.option_w) != np.asarray(st0.option_w)).any()
     counts = set(need.sum(0).tolist())
     if pairs:  # steps on which no lane, few lanes and every lane chose
         assert {0, 3} <= counts and counts & set(range(1, few + 1))
     else:  # without skills every lane chooses on every step
         assert counts == {3}
+
+
+def test_variates_by_number_are_those_of_jax_random_bit_for_bit():
+    # `uniform_at` computes variate i of jax.random.uniform's stream from the key and i alone; `Variates.cols`
+    # reads the block's head or computes the rest, and either gives `chunk_variates`' numbers.
+    key = jax.random.PRNGKey(11)
+    ref = np.asarray(jax.random.uniform(key, (50, 21)))
+    counts = np.random.default_rng(0).integers(0, 50 * 21, size=(7, 3))
+    got = np.asarray(T.uniform_at(key, jnp.asarray(counts, jnp.uint32)))
+    np.testing.assert_array_equal(got.view(np.uint32), ref.ravel()[counts].view(np.uint32))
+    keys = jnp.stack([key, jax.random.PRNGKey(12)])
+    refs = np.stack([ref, np.asarray(jax.random.uniform(keys[1], (50, 21)))])
+    step = 17
+    u = T.Variates(head=jnp.asarray(refs[:, step, :7]), key=keys, count=jnp.uint32(step * 21), n=21)
+    for start, stop in [(0, 2), (2, 7), (0, 21), (2, 21), (7, 21), (9, 12)]:
+        np.testing.assert_array_equal(np.asarray(u.cols(start, stop)), refs[:, step, start:stop])
+
+
+@struct.dataclass
+class _Probe:  # a lane state that records the variates each step sees
+    key: jax.Array
+    out: jax.Array
+    t: jax.Array
+
+
+def test_a_chunk_draws_the_variates_of_chunk_variates_whatever_it_draws_ahead():
+    # scan_in_blocks with every variate drawn with the block, and with only the first few (the rest by number
+    # where a step asks): each step sees the rows chunk_variates gives, and the keys move on alike.
+    n, steps = 9, 2_000
+    keys = jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
+
+    def run(n_head):
+        def body(st, u):
+            row = u if n_head is None else u.cols(0, n)
+            return st.replace(out=st.out.at[st.t].set(row), t=st.t + 1), None
+
+        st = _Probe(key=keys, out=jnp.zeros((steps, 2, n)), t=jnp.int32(0))
+        return jax.jit(lambda s: T.scan_in_blocks(body, s, steps, n, n_head))(st)
+
+    want = [T.chunk_variates(k, steps, n) for k in keys]
+    for n_head in (None, 3):
+        st = run(n_head)
+        for lane in range(2):
+            np.testing.assert_array_equal(np.asarray(st.out[:, lane]), np.asarray(want[lane][1]))
+            np.testing.assert_array_equal(np.asarray(st.key[lane]), np.asarray(want[lane][0]))
 
 
 def test_the_batch_search_gives_the_full_searchs_answer_inside_and_outside_the_radius():

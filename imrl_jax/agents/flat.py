@@ -167,14 +167,16 @@ class FlatAgent:
         `tasks.scan_in_blocks`."""
         learn, end = jax.vmap(self._learn), jax.vmap(self._end)
 
+        n_head = self.env.n_actions + 1  # the action's; the protocol's where it runs
+
         def body(st, u):
-            st, env_state, s_next, terminated, truncated = learn(st, u)
+            st, env_state, s_next, terminated, truncated = learn(st, u.cols(0, n_head))
             st = jax.lax.cond(jnp.any(terminated | truncated),
-                              lambda: end(st, env_state, s_next, terminated, truncated, u),
+                              lambda: end(st, env_state, s_next, terminated, truncated, u.cols(0, u.n)),
                               lambda: st.replace(env_state=env_state, s=s_next))
             return st, None
 
-        return scan_in_blocks(body, st, self.config.chunk_steps, self.n_uniforms)
+        return scan_in_blocks(body, st, self.config.chunk_steps, self.n_uniforms, n_head)
 
     def run_chunk(self, st: FlatState, consts=None, donate: bool = False) -> FlatState:
         """`chunk_steps` steps of a batch of lanes (jitted); `donate` consumes `st` (`tasks.TaskAgent.run_chunk`)."""

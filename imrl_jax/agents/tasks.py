@@ -53,6 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.extend.random import threefry2x32_p
 
 from imrl_jax.analysis import results as results_io
 from imrl_jax.config import identity_dict, to_dict
@@ -289,19 +290,73 @@ def variate_block(chunk_steps: int) -> int:
     return math.gcd(int(chunk_steps), VARIATE_BLOCK)
 
 
-def scan_in_blocks(body: Callable, st, chunk_steps: int, n_uniforms: int):
+def uniform_at(key: jax.Array, counts: jax.Array) -> jax.Array:
+    """Variates number `counts` (any shape, uint32) of the stream `jax.random.uniform(key, shape)` draws in float32:
+    `uniform(key, shape).ravel()[counts]`, bit for bit, with JAX's partitionable threefry (its default since 0.5):
+    there variate i is a function of the key and i alone, so a step can compute the few it needs and a block can
+    lay them out as its loop reads them. key: a raw (2,) uint32 key (`jax.random.PRNGKey`)."""
+    counts = jnp.asarray(counts, jnp.uint32)
+    # As jax.random: bits i = xor of threefry2x32(key, (hi(i), lo(i))), here hi = 0 (a block has < 2³² variates);
+    # a float in [1, 2) from the top 23 bits, minus 1.
+    b1, b2 = threefry2x32_p.bind(key[0], key[1], jnp.zeros_like(counts), counts)
+    ones = (b1 ^ b2) >> jnp.uint32(32 - 23) | jnp.uint32(0x3F800000)
+    return jax.lax.bitcast_convert_type(ones, jnp.float32) - jnp.float32(1.0)
+
+
+@struct.dataclass
+class Variates:
+    """One step's uniform variates of a batch of lanes in a chunk (`scan_in_blocks`): columns [0, n_head) drawn with
+    the block, the others computed only where a step asks for them (the protocol's, on the few steps where an
+    episode ends); either way the numbers `chunk_variates` gives."""
+
+    head: jax.Array  # (lanes, n_head) float32
+    key: jax.Array  # (lanes, 2) each lane's key of the block
+    count: jax.Array  # () uint32: the place of this step's first variate in the block's stream (step × n)
+    n: int = struct.field(pytree_node=False)  # variates per step
+
+    def cols(self, start: int, stop: int) -> jax.Array:
+        """(lanes, stop − start): columns [start, stop) of the step's variates."""
+        k = self.head.shape[-1]
+        if stop <= k:
+            return self.head[:, start:stop]
+        more = self.count + jnp.arange(max(start, k), stop, dtype=jnp.uint32)
+        lazy = jax.vmap(uniform_at, in_axes=(0, None))(self.key, more)
+        return lazy if start >= k else jnp.concatenate([self.head[:, start:], lazy], axis=-1)
+
+
+def scan_in_blocks(body: Callable, st, chunk_steps: int, n_uniforms: int, n_head: int | None = None):
     """`chunk_steps` steps of a batch of lanes: body(st, u) -> (st, None) with u (lanes, n_uniforms), st.key
     (lanes, 2) the lanes' keys. Each block of `variate_block(chunk_steps)` steps first splits every lane's key and
     draws the block's variates from one half in one call (on CPU each `jax.random` call is a rolled loop: one call
     per step cost a fifth of a step, session 9). Blocks, not the whole chunk: a chunk's variates in one array (30 MB
     for 10 lanes × 20 000 steps) were allocated afresh and transposed on every call and fell out of the cache
-    (docs/tasks.md, session 12). `chunk_variates` gives one lane's variates for stepping by hand."""
+    (docs/tasks.md, session 12). `chunk_variates` gives one lane's variates for stepping by hand.
+
+    n_head: u is a `Variates` whose first n_head columns the block draws, the others only where a step asks for
+    them. The block draws them step-minor (variate j of every step, then j + 1), which XLA's CPU code vectorises
+    where it did not the step-major draw, and moves them to step-major for the loop (session 19: all 21 variates of
+    a 20-lane step 2.6 → 1.4 µs, the first 7 alone 0.5)."""
     block = variate_block(chunk_steps)
+    n = int(n_uniforms)
+    k = n if n_head is None else int(n_head)
+    partitionable = bool(jax.config.jax_threefry_partitionable)
+    if not partitionable:  # variates by number need the partitionable threefry: draw all of them, as before
+        k = n
+    counts = (jax.lax.iota(jnp.uint32, block)[None, :] * jnp.uint32(n) + jax.lax.iota(jnp.uint32, k)[:, None])
 
     def one_block(st, _):
         keys = jax.vmap(jax.random.split)(st.key)
-        us = jax.vmap(lambda k: jax.random.uniform(k, (block, n_uniforms)))(keys[:, 1])
-        st, _ = jax.lax.scan(body, st.replace(key=keys[:, 0]), jnp.swapaxes(us, 0, 1))
+        if partitionable:
+            us = jnp.moveaxis(jax.vmap(uniform_at, in_axes=(0, None))(keys[:, 1], counts), 2, 0)  # (block, L, k)
+        else:
+            us = jnp.swapaxes(jax.vmap(lambda kk: jax.random.uniform(kk, (block, n)))(keys[:, 1]), 0, 1)
+        if n_head is None:
+            step = body
+        else:
+            def step(st, x):
+                return body(st, Variates(head=x[0], key=keys[:, 1], count=x[1] * jnp.uint32(n), n=n))
+            us = (us, jax.lax.iota(jnp.uint32, block))
+        st, _ = jax.lax.scan(step, st.replace(key=keys[:, 0]), us)
         return st, None
 
     return jax.lax.scan(one_block, st, None, length=chunk_steps // block)[0]
@@ -942,8 +997,10 @@ class TaskAgent:
         choose, move, learn = jax.vmap(self._choose), jax.vmap(self._move), jax.vmap(self._learn)
         protocol, top, after = jax.vmap(self._protocol), jax.vmap(self._top_update), jax.vmap(self._after)
 
+        n_head = 2 + self.env.n_actions + 1  # the choice's and the action's; the protocol's where it runs
+
         def body(st, u):
-            u_choice, u_act = self._split_u(u)
+            u_choice, u_act = self._split_u(u.cols(0, n_head))
 
             def chosen(s):  # what a choice changes (the tables stay out of the conditional's answer)
                 return s.choice, s.s_start, s.smdp
@@ -954,7 +1011,7 @@ class TaskAgent:
             st = st.replace(choice=choice, s_start=s_start, smdp=smdp)
             action, q_opt, stepped, reward, terminated, truncated = move(st, skills, u_act)
             env_state, record = jax.lax.cond(jnp.any(terminated | truncated),
-                                             lambda: protocol(st, stepped, terminated, truncated, u_act),
+                                             lambda: protocol(st, stepped, terminated, truncated, u.cols(2, u.n)),
                                              lambda: (stepped, st.record))
             states = after(stepped, env_state, terminated, truncated)
             found = (states, (st.cluster, st.node) if self.skill_free else
@@ -972,7 +1029,7 @@ class TaskAgent:
             top_w = self._update_by_count(ended, st.top_w, top_few, top_all, st.replace(top_w=None))
             return st.replace(top_w=top_w), None
 
-        return scan_in_blocks(body, st, self.config.chunk_steps, self.n_uniforms)
+        return scan_in_blocks(body, st, self.config.chunk_steps, self.n_uniforms, n_head)
 
     def run_chunk(self, st: TaskState, skills: Skills, donate: bool = False) -> TaskState:
         """`chunk_steps` steps of a batch of lanes (jitted). With `donate` the call consumes `st`: its arrays

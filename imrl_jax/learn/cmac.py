@@ -119,6 +119,11 @@ def q_values(params: CMACParams, weights: jax.Array, state: jax.Array, coding: j
     """Q(state, ·) of `coding`: (n_actions,). lane: `weights` are those of many lanes (a leading lane axis) and
     `params` lane `lane`'s; Q is read from that lane's weights with the one gather (no copy of its table)."""
     idx = tile_indices(params, state, coding)
+    if params.action_last:
+        rows = _flat_rows(params, coding, idx)
+        flat = weights.reshape(weights.shape[: weights.ndim - 4] + (-1, weights.shape[-1]))
+        at = (rows,) if lane is None else (lane, rows)
+        return flat.at[at].get(mode="promise_in_bounds").sum(axis=0)
     # One gather of n_tilings x n_actions weights (indexing weights[coding] first would copy the whole coding).
     at = weight_index(params, coding, slice(None), jnp.arange(params.n_tilings), idx)
     active = weights[at if lane is None else (lane, *at)]  # (tilings, A)
@@ -141,9 +146,26 @@ def update(
     q: Q(state, action) as `q_values(params, weights, state, coding)[action]` gave it, when the caller has it
     (saves a gather in a hot loop; it must be of these weights).
     """
-    at, delta = update_at(params, weights, state, action, target, lr, coding, q)
     # Each tiling has exactly one active tile, so the scattered indices never collide.
+    if params.action_last:
+        idx = tile_indices(params, state, coding)
+        rows = _flat_rows(params, coding, idx)
+        flat = weights.reshape(-1, weights.shape[-1])
+        if q is None:
+            q = flat.at[rows, action].get(mode="promise_in_bounds").sum()
+        delta = jnp.asarray(lr, jnp.float32) * (jnp.asarray(target, jnp.float32) - q) / params.n_tilings
+        return flat.at[rows, action].add(delta, mode="promise_in_bounds").reshape(weights.shape)
+    at, delta = update_at(params, weights, state, action, target, lr, coding, q)
     return weights.at[at].add(delta)
+
+
+def _flat_rows(params: CMACParams, coding, idx: jax.Array) -> jax.Array:
+    """(n_tilings,) uint32: the active tiles' rows of an action-last table seen as (codings·tilings·tiles,
+    n_actions), for a coding in range. One index instead of three, and unsigned, so the gather has no wrap of
+    negative indices to compute (XLA still clamps it into the table), the same weights read and updated (session 19:
+    a lookup of 20 lanes 3.9 → 3.5 µs, the whole task-phase step −4 %)."""
+    t = jnp.arange(params.n_tilings, dtype=jnp.int32)
+    return ((jnp.asarray(coding, jnp.int32) * params.n_tilings + t) * params.tiles_per_tiling + idx).astype(jnp.uint32)
 
 
 def update_at(params: CMACParams, weights: jax.Array, state: jax.Array, action: jax.Array | int,

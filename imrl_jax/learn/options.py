@@ -228,8 +228,8 @@ def nearest_near(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> tuple[jax.Arr
     d, kk = fn.nodes_fm.shape[0], fn.n_near
     d2 = ops.sq_dist(row[: d * kk].reshape(d, kk), s)
     keys = row[d * kk : d * kk + kk]
-    m = jnp.min(d2)
-    return _decode(fn, jnp.min(jnp.where(d2 == m, keys, jnp.inf)))
+    m = ops.min_last(d2)  # jnp.min's answer, in one vectorised loop (session 19)
+    return _decode(fn, ops.min_last(jnp.where(d2 == m, keys, jnp.inf)))
 
 
 def available_in_cluster(table: SkillTable, cluster: jax.Array) -> jax.Array:
