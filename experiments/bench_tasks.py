@@ -14,7 +14,8 @@ synthetic snapshot of `fig7_tasks.py --bench`):
    the nearest-node search over every node (and the session-12 form by index), the batch search of session 16 on
    states near their anchors (its local branch on most steps), one skill value lookup, a lookup
    and an update, the skill's two lookups and its update (as a step runs them), the domain step with the scaled
-   observation, one top-level lookup;
+   observation, one top-level lookup; a block's uniform variates drawn as before session 19 and as the chunk draws
+   them now;
 3. with --shortcuts, two exact shortcuts of the nearest-node search, measured on the states of a real run
    (docs/tasks.md, session 12): how often a lane (and every lane of the batch of 10) may skip the search because
    s' is within a safe radius of the last nearest node; and what share of the nodes lie on a cluster boundary of
@@ -158,6 +159,16 @@ def parts(snap, args) -> None:
     for name, carry, body in cases:
         f = jax.jit(lambda c, xs, body=body: jax.lax.scan(body, c, xs))
         dt = best_of(lambda f=f, carry=carry: f(carry, xs)) / steps
+        print(f"   {name:44s} {dt * 1e6:6.2f} us per step", flush=True)
+    # A block's variates: every one drawn step-major, as before session 19, and the head the chunk draws now,
+    # step-minor and moved to the loop's order (`tasks.scan_in_blocks`), per step of the block.
+    block, n, head = T.variate_block(steps), agent.n_uniforms, 2 + agent.env.n_actions + 1
+    counts = (jnp.arange(block, dtype=jnp.uint32)[None, :] * n + jnp.arange(head, dtype=jnp.uint32)[:, None])
+    draws = [(f"variates: all {n} drawn step-major", jax.jit(jax.vmap(lambda k: jax.random.uniform(k, (block, n))))),
+             (f"variates: the first {head} step-minor (the chunk)",
+              jax.jit(lambda ks: jnp.moveaxis(jax.vmap(T.uniform_at, in_axes=(0, None))(ks, counts), 2, 0)))]
+    for name, f in draws:
+        dt = best_of(lambda f=f: f(st.key)) / block
         print(f"   {name:44s} {dt * 1e6:6.2f} us per step", flush=True)
 
 
