@@ -454,12 +454,15 @@ def test_a_chunk_draws_the_variates_of_chunk_variates_whatever_it_draws_ahead():
         st = _Probe(key=keys, out=jnp.zeros((steps, 2, n)), t=jnp.int32(0))
         return jax.jit(lambda s: T.scan_in_blocks(body, s, steps, n, n_head))(st)
 
-    want = [T.chunk_variates(k, steps, n) for k in keys]
-    for n_head in (None, 3):
-        st = run(n_head)
-        for lane in range(2):
-            np.testing.assert_array_equal(np.asarray(st.out[:, lane]), np.asarray(want[lane][1]))
-            np.testing.assert_array_equal(np.asarray(st.key[lane]), np.asarray(want[lane][0]))
+    # Without JAX's partitionable threefry the block draws every variate (and chunk_variates' stream is another).
+    for partitionable in (True, False):
+        with jax.threefry_partitionable(partitionable):
+            want = [T.chunk_variates(k, steps, n) for k in keys]
+            for n_head in (None, 3):
+                st = run(n_head)
+                for lane in range(2):
+                    np.testing.assert_array_equal(np.asarray(st.out[:, lane]), np.asarray(want[lane][1]))
+                    np.testing.assert_array_equal(np.asarray(st.key[lane]), np.asarray(want[lane][0]))
 
 
 def test_the_batch_search_gives_the_full_searchs_answer_inside_and_outside_the_radius():

@@ -153,10 +153,15 @@ def update(
         flat = weights.reshape(-1, weights.shape[-1])
         if q is None:
             q = flat.at[rows, action].get(mode="promise_in_bounds").sum()
-        delta = jnp.asarray(lr, jnp.float32) * (jnp.asarray(target, jnp.float32) - q) / params.n_tilings
+        delta = _delta(params, lr, target, q)
         return flat.at[rows, action].add(delta, mode="promise_in_bounds").reshape(weights.shape)
     at, delta = update_at(params, weights, state, action, target, lr, coding, q)
     return weights.at[at].add(delta)
+
+
+def _delta(params: CMACParams, lr, target, q) -> jax.Array:
+    """How far each active weight moves: lr·(target − Q)/n_tilings (any matching shapes)."""
+    return jnp.asarray(lr, jnp.float32) * (jnp.asarray(target, jnp.float32) - q) / params.n_tilings
 
 
 def _flat_rows(params: CMACParams, coding, idx: jax.Array) -> jax.Array:
@@ -181,7 +186,7 @@ def update_at(params: CMACParams, weights: jax.Array, state: jax.Array, action: 
         at = (lane, *at)
     if q is None:
         q = weights[at].sum()
-    delta = jnp.asarray(lr, jnp.float32) * (jnp.asarray(target, jnp.float32) - q) / params.n_tilings
+    delta = _delta(params, lr, target, q)
     return at, delta
 
 
@@ -209,7 +214,7 @@ def update_all(
     idx = tile_indices(params, state, codings[:, 0])  # (n_codings, n_tilings)
     at = weight_index(params, codings, action, tilings, idx)
     q = weights[at].sum(axis=1)  # (n_codings,)
-    delta = jnp.asarray(lrs, jnp.float32) * (jnp.asarray(targets, jnp.float32) - q) / params.n_tilings
+    delta = _delta(params, lrs, targets, q)
     delta = jnp.where(jnp.asarray(lrs) != 0, delta, 0.0)  # no NaN/inf leaks into codings that do not learn
     return weights.at[at].add(delta[:, None])
 
