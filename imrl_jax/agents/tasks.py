@@ -339,10 +339,10 @@ def scan_in_blocks(body: Callable, st, chunk_steps: int, n_uniforms: int, n_head
     block = variate_block(chunk_steps)
     n = int(n_uniforms)
     k = n if n_head is None else int(n_head)
+    # Variates by number need the partitionable threefry; without it the block draws all of them, as before.
     partitionable = bool(jax.config.jax_threefry_partitionable)
-    if not partitionable:  # variates by number need the partitionable threefry: draw all of them, as before
-        k = n
-    counts = (jax.lax.iota(jnp.uint32, block)[None, :] * jnp.uint32(n) + jax.lax.iota(jnp.uint32, k)[:, None])
+    if partitionable:  # variate j of step t is number t·n + j of the block's stream
+        counts = (jax.lax.iota(jnp.uint32, block)[None, :] * jnp.uint32(n) + jax.lax.iota(jnp.uint32, k)[:, None])
 
     def one_block(st, _):
         keys = jax.vmap(jax.random.split)(st.key)
