@@ -13,6 +13,7 @@ Default: 4 seeds × 60 000 steps (a few minutes on 2 CPU cores). Writes to resul
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 from pathlib import Path
 
@@ -23,12 +24,15 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from imrl_jax.agents.development import DevelopmentConfig, chunk_rate, processes_for, run_development  # noqa: E402
+from imrl_jax.agents.development import DevelopmentConfig, chunk_rate  # noqa: E402
 from imrl_jax.analysis import figures  # noqa: E402
 from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
+from imrl_jax.runtime.cores import processes_for  # noqa: E402
+from imrl_jax.runtime.development import develop  # noqa: E402
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--steps", type=int, default=60_000)
@@ -52,7 +56,7 @@ def main(argv=None):
     )
     print(f"developmental period: {args.seeds} seeds × {steps} steps, motivation {args.motivation}")
     processes = args.processes or processes_for(args.seeds)
-    res = run_development(cfg, seeds=range(args.seeds), out=out / "run", processes=processes)
+    res = develop(cfg, seeds=range(args.seeds), out=out / "run", processes=processes)
 
     figures.plot_success({args.motivation: res}, out / "success.png")
     figures.plot_explore({args.motivation: res}, out / "explore.png")

@@ -61,7 +61,7 @@ def min_last(x: jax.Array) -> jax.Array:
     """`jnp.min(x, axis=-1)`, the same answer (NaN propagates), as a halving tree of elementwise minima over the
     last axis (padded with +inf to a power of two). XLA's CPU backend splits a reduction of more than 32 elements
     into a `reduce-window` of 32 and a second reduce, two kernels that are not vectorised; the tree fuses into one
-    loop with its inputs. For short rows (the 64 candidates of the nearest-node search: docs/tasks.md, session 19).
+    loop with its inputs. For short rows (the 64 candidates of the nearest-node search: docs/tasks.md, 2026-12-21).
     """
     x = jnp.asarray(x)
     n = x.shape[-1]

@@ -14,6 +14,9 @@ configs:
 Every config runs its seeds vmapped in one call and writes `<out>/<experiment>/<config-hash>/`. A config whose
 folder already holds its metrics file is skipped, so a sweep that was interrupted and started again loses nothing
 that had finished (files are written atomically: a killed run never leaves a file that looks finished).
+
+Progress goes to the module logger (`logging.getLogger("imrl_jax.sweep")`) at INFO level; a script shows it with
+e.g. `logging.basicConfig(level=logging.INFO, format="%(message)s")`.
 """
 
 from __future__ import annotations
@@ -21,14 +24,17 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import logging
 import time
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from imrl_jax.analysis import results as results_io
+from imrl_jax import files
 from imrl_jax.config import config_hash
+
+log = logging.getLogger(__name__)
 
 SWEEP_KEYS = {"experiment", "seeds", "base", "grid"}
 
@@ -79,13 +85,13 @@ def expand(spec: dict[str, Any]) -> list[dict[str, Any]]:
 def default_experiments(processes: int = 1) -> dict[str, tuple[Callable[[dict], Any], Callable[..., Any]]]:
     """The experiments a sweep file can name: name -> (make_config(dict), run(config, seeds, out=folder)).
 
-    processes: each config's seeds split over this many processes (`run_development(processes=)`)."""
-    from imrl_jax.agents.development import DevelopmentConfig, run_development
+    processes: each config's seeds split over this many processes (`runtime.development.develop(processes=)`)."""
+    from imrl_jax.agents.development import DevelopmentConfig
+    from imrl_jax.runtime.development import develop
 
     return {
         "development": (DevelopmentConfig.from_dict,
-                        lambda cfg, seeds, out: run_development(cfg, seeds, out=out, progress=False,
-                                                                processes=processes)),
+                        lambda cfg, seeds, out: develop(cfg, seeds, out=out, progress=False, processes=processes)),
     }
 
 
@@ -98,7 +104,7 @@ def run_sweep(
     """Run every config of `spec` not finished yet; returns the config folders in grid order.
 
     experiments maps a name to (make_config(dict) -> config, run(config, seeds, out=folder));
-    default: `default_experiments()`.
+    default: `default_experiments()`. progress: log each config's start and end (INFO, the module logger).
     """
     experiments = experiments if experiments is not None else default_experiments()
     name = spec["experiment"]
@@ -110,15 +116,14 @@ def run_sweep(
     for i, cfg in enumerate(configs):
         folder = Path(out) / name / config_hash(cfg)
         folders.append(folder)
-        if results_io.is_finished(folder):
+        if files.is_finished(folder):
             if progress:
-                print(f"[sweep] {i + 1}/{len(configs)} {folder.name}: finished earlier, skipped", flush=True)
+                log.info("[sweep] %d/%d %s: finished earlier, skipped", i + 1, len(configs), folder.name)
             continue
         if progress:
-            print(f"[sweep] {i + 1}/{len(configs)} {folder.name}: running {len(spec['seeds'])} seeds", flush=True)
+            log.info("[sweep] %d/%d %s: running %d seeds", i + 1, len(configs), folder.name, len(spec["seeds"]))
         t0 = time.perf_counter()
         run(cfg, spec["seeds"], out=folder)
         if progress:
-            print(f"[sweep] {i + 1}/{len(configs)} {folder.name}: done in {time.perf_counter() - t0:.1f} s",
-                  flush=True)
+            log.info("[sweep] %d/%d %s: done in %.1f s", i + 1, len(configs), folder.name, time.perf_counter() - t0)
     return folders

@@ -1,3 +1,4 @@
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +24,7 @@ def ref_tiles(offsets, res, state):
 def test_offsets_within_one_tile_width():
     p = cmac.make(jax.random.key(0), RES, T, n_codings=5)
     off = np.asarray(p.offsets)
-    assert off.shape == (5, T, 4)
+    chex.assert_shape(off, (5, T, 4))
     assert np.all(off >= 0)
     assert np.all(off < 1.0 / np.asarray(RES)[None, None, :])
     # independent codings have different offsets
@@ -41,12 +42,17 @@ def test_tile_indices_match_reference():
         want = np.stack([ref_tiles(p.offsets[c], RES, s.astype(np.float32)) for s in states])
         np.testing.assert_array_equal(got, want)
         assert got.min() >= 0 and got.max() < p.tiles_per_tiling
+    # one state per call (vmap for many): a batch, or a state of the wrong dimension, is refused at trace time
+    for bad in (jnp.zeros((T, 4)), jnp.zeros(1), jnp.zeros(5)):
+        with pytest.raises(AssertionError):
+            cmac.tile_indices(p, bad, 0)
 
 
 def test_initial_q_is_init_value():
     p = cmac.make(jax.random.key(2), RES, T, n_codings=2)
     w = cmac.init_weights(p, 4, -100.0)
-    assert w.shape == (2, 4, T, p.tiles_per_tiling)
+    chex.assert_shape(w, (2, 4, T, p.tiles_per_tiling))
+    chex.assert_type(w, jnp.float32)
     q = cmac.q_values(p, w, jnp.array([0.3, 0.2, 0.9, 0.1]), 1)
     np.testing.assert_allclose(np.asarray(q), -100.0, rtol=1e-6)
 
@@ -137,6 +143,8 @@ def test_q_values_all_and_update_all_match_single_coding_calls(action_last):
     np.testing.assert_allclose(got, np.asarray(want), rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(got[1], np.asarray(w)[1])
     np.testing.assert_array_equal(got[3], np.asarray(w)[3])
+    with pytest.raises(AssertionError):  # one target and one lr per coding
+        cmac.update_all(params, w, s, 2, targets[:, None], lrs)
     # lr 1: Q(s, 2) of coding 0 becomes its target
     assert abs(float(cmac.q_values(params, jnp.asarray(got), s, 0)[2]) - float(targets[0])) < 1e-4
 
@@ -147,7 +155,7 @@ def test_the_action_last_layout_holds_the_same_values_and_learns_the_same():
     p = cmac.make(jax.random.key(6), RES, T, n_codings=3)
     p_last = cmac.make(jax.random.key(6), RES, T, n_codings=3, action_last=True)
     np.testing.assert_array_equal(np.asarray(p.offsets), np.asarray(p_last.offsets))  # same offsets
-    assert cmac.init_weights(p_last, 5, 0.0).shape == (3, T, p.tiles_per_tiling, 5)
+    chex.assert_shape(cmac.init_weights(p_last, 5, 0.0), (3, T, p.tiles_per_tiling, 5))
     rng = np.random.default_rng(2)
     w = jnp.asarray(rng.normal(size=(3, 5, T, p.tiles_per_tiling)).astype(np.float32))
     v = cmac.to_action_last(w)

@@ -11,10 +11,11 @@ from imrl_jax.agents.development import (
     OGAHCConfig,
     chunk_rate,
     load_results,
-    load_snapshot,
     run_development,
 )
 from imrl_jax.config import with_overrides
+from imrl_jax.files import load_snapshot
+from imrl_jax.runtime.development import develop
 from imrl_jax.sweep import expand, read_sweep, run_sweep
 
 # Small budgets: discovery every 1 000 steps with small clusters, so that skills appear within a few thousand
@@ -227,7 +228,7 @@ def test_interrupted_run_resumes_from_its_checkpoint_and_equals_uninterrupted(no
 
     with pytest.raises(KeyboardInterrupt):
         run_development(TINY, seeds=[0, 1], out=out, progress=False, callback=die_at_3000, checkpoint_every=1_000)
-    assert (out / "checkpoint.pkl").exists() and not (out / "metrics.npz").exists()
+    assert (out / "checkpoint.npz").exists() and not (out / "metrics.npz").exists()
     other = dataclasses.replace(TINY, motivation="prediction_error")
     with pytest.raises(ValueError, match="another run"):
         run_development(other, seeds=[0, 1], out=out, progress=False)
@@ -236,7 +237,7 @@ def test_interrupted_run_resumes_from_its_checkpoint_and_equals_uninterrupted(no
     res = run_development(TINY, seeds=[0, 1], out=out, progress=False, callback=lambda i: seen.append(i["step"]))
     # only the chunks after the checkpoint (written at 3 000) ran again
     assert seen == list(range(4_000, TINY.total_steps + 1, TINY.chunk_steps))
-    assert not (out / "checkpoint.pkl").exists()
+    assert not (out / "checkpoint.npz").exists()
     for k in novelty_run.metrics:
         np.testing.assert_array_equal(res.metrics[k], novelty_run.metrics[k], err_msg=k)
     assert res.final_skills == novelty_run.final_skills
@@ -246,7 +247,7 @@ def test_processes_split_the_seeds_and_merge_to_the_same_run(novelty_run, tmp_pa
     """Two single-threaded processes of one seed each give the one-process run: metrics, graphs, skills and every
     snapshot array identical; the parts' folders are gone and their timings kept."""
     out = tmp_path / "split"
-    res = run_development(TINY, seeds=[0, 1], out=out, progress=False, processes=2)
+    res = develop(TINY, seeds=[0, 1], out=out, progress=False, processes=2)
     assert res.seeds == novelty_run.seeds and res.final_skills == novelty_run.final_skills
     for group in ("metrics", "per_skill"):
         a, b = getattr(res, group), getattr(novelty_run, group)
@@ -272,6 +273,6 @@ def test_processes_split_the_seeds_and_merge_to_the_same_run(novelty_run, tmp_pa
     assert chunk_rate(again) == pytest.approx(sum(timed / p["chunks_s"] for p in again.timings["parts"]))
     np.testing.assert_array_equal(again.metrics["success_ratio"], novelty_run.metrics["success_ratio"])
     with pytest.raises(ValueError, match="processes must be a positive int"):
-        run_development(TINY, seeds=[0, 1], processes=0)
+        develop(TINY, seeds=[0, 1], processes=0)
     with pytest.raises(ValueError, match="callback"):
-        run_development(TINY, seeds=[0, 1], processes=2, callback=print)
+        develop(TINY, seeds=[0, 1], processes=2, callback=print)

@@ -1,22 +1,24 @@
 """The "No skills" baseline: learning on an easy task, the Q-learning update, vmap consistency, bad input."""
 
-import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configs import flat_config, replace
 
-from imrl_jax.agents.flat import FlatAgent, FlatConfig, run_flat
-from imrl_jax.agents.tasks import chunk_variates
+from imrl_jax.agents.flat import FlatAgent
 from imrl_jax.envs.multivalley import EnvParams
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac
+from imrl_jax.runtime import lanes as L
+from imrl_jax.runtime.tasks import run_flat
+from imrl_jax.runtime.variates import chunk_variates
 
 # An easy pair of tasks, (0, 1) and (1, 0): reach the neighbouring valley at any speed (a mountain-car crossing);
 # the learner keeps the paper's CMAC, ε, γ and lr.
-EASY = FlatConfig(
+EASY = flat_config(
     n_episodes=60, chunk_steps=5_000, task_subset=(0, 3),
     env=EnvParams(goal_speed=1.0, floor_half_width=math.pi / 3, max_steps_in_episode=3_000),
 )
@@ -32,7 +34,7 @@ def test_flat_agent_improves_on_an_easy_task():
 
 
 def test_flat_agent_with_traces_improves_on_an_easy_task():
-    res = run_flat(dataclasses.replace(EASY, trace_lambda=0.9), seeds=[0], progress=False)
+    res = run_flat(replace(EASY, trace_lambda=0.9), seeds=[0], progress=False)
     x = res.steps_per_episode[0]
     assert np.all(np.isfinite(x))
     first, last = x[:10].mean(), x[-10:].mean()
@@ -40,11 +42,11 @@ def test_flat_agent_with_traces_improves_on_an_easy_task():
 
 
 def test_trace_step_spreads_the_correction_over_the_recent_pairs():
-    cfg = FlatConfig(n_episodes=2, chunk_steps=10, trace_lambda=0.9)
+    cfg = flat_config(n_episodes=2, chunk_steps=10, trace_lambda=0.9)
     agent = FlatAgent(cfg)
     st = agent.init(jax.random.PRNGKey(3))
     assert st.trace.e.shape == (20,)  # (0.9 · 0.99)^k >= 0.1 for k < 20
-    step = jax.jit(agent.agent_step)
+    step = jax.jit(agent.step)
     states = [st]
     for _ in range(6):
         states.append(step(states[-1]))
@@ -61,9 +63,9 @@ def test_trace_step_spreads_the_correction_over_the_recent_pairs():
 
 
 def test_after_a_timeout_reset_the_flat_agent_continues_from_the_reset_state():
-    cfg = FlatConfig(n_episodes=2, chunk_steps=10, timeout_reset=True, env=EnvParams(max_steps_in_episode=3))
+    cfg = flat_config(n_episodes=2, chunk_steps=10, timeout_reset=True, env=EnvParams(max_steps_in_episode=3))
     agent = FlatAgent(cfg)
-    step = jax.jit(agent.agent_step)
+    step = jax.jit(agent.step)
     st = agent.init(jax.random.PRNGKey(2))
     for _ in range(3):
         st = step(st)
@@ -75,10 +77,10 @@ def test_after_a_timeout_reset_the_flat_agent_continues_from_the_reset_state():
 
 
 def test_one_step_is_the_q_learning_update():
-    cfg = FlatConfig(n_episodes=2, chunk_steps=10)
+    cfg = flat_config(n_episodes=2, chunk_steps=10)
     agent = FlatAgent(cfg)
     st = agent.init(jax.random.PRNGKey(3))
-    new = jax.jit(agent.agent_step)(st)
+    new = jax.jit(agent.step)(st)
     task = int(st.env_state.task)
     # Replay the step by hand: the action is the one whose value changed.
     q_before = np.asarray(cmac.q_values(st.w_cmac, st.w, st.s, task))
@@ -96,7 +98,7 @@ def test_one_step_is_the_q_learning_update():
 
 
 def test_vmap_gives_the_numbers_of_a_single_lane():
-    cfg = FlatConfig(n_episodes=3, chunk_steps=500, env=EnvParams(max_steps_in_episode=500))
+    cfg = flat_config(n_episodes=3, chunk_steps=500, env=EnvParams(max_steps_in_episode=500))
     both = run_flat(cfg, seeds=[4, 5], progress=False)
     alone = run_flat(cfg, seeds=[5], progress=False)
     np.testing.assert_array_equal(both.steps_per_episode[1], alone.steps_per_episode[0])
@@ -104,7 +106,7 @@ def test_vmap_gives_the_numbers_of_a_single_lane():
 
 
 def test_finished_lanes_leave_the_batch_and_the_rest_give_the_same_numbers():
-    cfg = dataclasses.replace(EASY, n_episodes=4, chunk_steps=250)  # episodes of uneven length
+    cfg = replace(EASY, n_episodes=4, chunk_steps=250)  # episodes of uneven length
     three = run_flat(cfg, seeds=[4, 5, 6], progress=False)
     # Some lane finished chunks before the last one, and ran no further (fewer lane-steps than 3 full lanes).
     assert three.timings["lane_steps"] < 3 * three.total_steps
@@ -116,35 +118,35 @@ def test_finished_lanes_leave_the_batch_and_the_rest_give_the_same_numbers():
 
 def test_bad_input_is_named():
     with pytest.raises(ValueError, match="resolutions"):
-        FlatConfig(resolutions=(7, 7, 5))
+        flat_config(resolutions=(7, 7, 5))
     with pytest.raises(ValueError, match="chunk_steps"):
-        FlatConfig(chunk_steps=0)
+        flat_config(chunk_steps=0)
     with pytest.raises(ValueError, match="n_valleys"):
-        FlatConfig(n_valleys=1)
+        flat_config(n_valleys=1)
     with pytest.raises(TypeError, match="env"):
-        FlatConfig(env={"goal_speed": 0.03})
+        flat_config(env={"goal_speed": 0.03})
     with pytest.raises(ValueError, match="lambda"):
-        FlatConfig(trace_lambda=1.2)
+        flat_config(trace_lambda=1.2)
     with pytest.raises(ValueError, match="min_value"):
-        FlatConfig(trace_lambda=0.9, trace_min=0.0)
+        flat_config(trace_lambda=0.9, trace_min=0.0)
     with pytest.raises(ValueError, match="distinct"):
-        run_flat(FlatConfig(n_episodes=1), seeds=[1, 1], progress=False)
+        run_flat(flat_config(n_episodes=1), seeds=[1, 1], progress=False)
 
 
 @pytest.mark.parametrize("over", [{}, {"timeout_reset": True, "trace_lambda": 0.9}])
 def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over):
     # The chunk runs the protocol only on steps where some lane's episode ended; stepping each lane alone with
     # `agent_step` (which always runs it) from the chunk's own variates must give the same state, bit for bit.
-    cfg = FlatConfig(n_episodes=50, chunk_steps=300, env=EnvParams(max_steps_in_episode=60), **over)
+    cfg = flat_config(n_episodes=50, chunk_steps=300, env=EnvParams(max_steps_in_episode=60), **over)
     agent = FlatAgent(cfg)
     st0 = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in range(3)]))
     # Episodes that end on different steps in different lanes.
     st0 = st0.replace(env_state=st0.env_state.replace(time=jnp.asarray([0, 17, 41], jnp.int32)))
-    batch = agent.run_chunk(st0)
-    step = jax.jit(agent.agent_step)
+    batch = L.chunk_for(agent)(st0)
+    step = jax.jit(agent.step)
     for lane in range(3):
         st = jax.tree.map(lambda x, i=lane: x[i], st0)
-        key, us = chunk_variates(st.key, cfg.chunk_steps, agent.n_uniforms)
+        key, us = chunk_variates(st.key, cfg.protocol.chunk_steps, agent.n_uniforms)
         st = st.replace(key=key)
         for u in us:
             st = step(st, u)

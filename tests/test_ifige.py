@@ -12,7 +12,7 @@ ALPHA, ZETA, NV = 0.25, 0.2, 6
 
 
 class RefIFIGE:
-    """Plain float64 IFIGE with the decisions of ALGORITHMS.md §2 / ifige.py: after every change of a node every
+    """Plain float64 IFIGE with the decisions of docs/graph.md / ifige.py: after every change of a node every
     exemplar is regrouped to its nearest node and each node keeps its n_v newest; a split adds the second 2-means
     centre first, then moves v to the first one (regrouping after each)."""
 

@@ -1,20 +1,25 @@
-"""The lane pool (imrl_jax.agents.lane_pool): a lane's numbers do not depend on its batch's capacities, and a pool
+"""The lane pool (imrl_jax.runtime.lane_pool): a lane's numbers do not depend on its batch's capacities, and a pool
 of settings gives each setting what it gives alone, also after an interruption."""
 
-import dataclasses
+import logging
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configs import flat_config, replace
 from test_tasks import ADJACENT, SMALL, handmade_snapshot
 
-from imrl_jax.agents import lane_pool as P
-from imrl_jax.agents import tasks as T
-from imrl_jax.analysis import results as R
+from imrl_jax import files as R
+from imrl_jax.agents import protocol as PR
+from imrl_jax.agents import skill_agent as SA
+from imrl_jax.agents import skills as S
 from imrl_jax.envs.multivalley import EnvParams
 from imrl_jax.learn import qlearning as ql
+from imrl_jax.runtime import lane_pool as P
+from imrl_jax.runtime import lanes as L
+from imrl_jax.runtime import tasks as RT
 
 
 def test_among_u_draws_the_kth_available_entry_whatever_follows_the_last():
@@ -38,17 +43,17 @@ def test_among_u_draws_the_kth_available_entry_whatever_follows_the_last():
 def test_a_lane_does_not_depend_on_the_capacities_of_its_batch():
     """The same lanes with more node, option and cluster slots and a larger search key: the same state after a
     chunk, bit for bit (the primitives' columns of the top level sit after the option slots)."""
-    cfg = dataclasses.replace(SMALL, n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400,
+    cfg = replace(SMALL, n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400,
                               timeout_reset=True)
-    parts = [T.skills_from_snapshot(handmade_snapshot(2, skills=ADJACENT[:5]), i, cfg) for i in range(2)]
-    need = T.skills_capacity(parts)
-    big = T.Capacity(need.nodes + 70, need.options + 5, need.clusters + 3, need.k * 4)
+    parts = [S.skills_from_snapshot(handmade_snapshot(2, skills=ADJACENT[:5]), i, cfg) for i in range(2)]
+    need = S.skills_capacity(parts)
+    big = S.Capacity(need.nodes + 70, need.options + 5, need.clusters + 3, need.k * 4)
     out = {}
     for name, cap in (("own", need), ("big", big)):
-        skills = T.stack_skills(parts, capacity=cap)
-        agent = T.TaskAgent(cfg, cap.options)
+        skills = S.stack_skills(parts, capacity=cap)
+        agent = SA.SkillAgent(cfg, cap.options)
         st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in (3, 4)]), skills)
-        st = agent.run_chunk(agent.run_chunk(st, skills), skills)
+        st = L.chunk_for(agent)(L.chunk_for(agent)(st, skills), skills)
         out[name] = (jax.device_get(st), cap.options)
     (a, oa), (b, ob) = out["own"], out["big"]
     assert int(a.record.count.min()) >= 3
@@ -63,7 +68,7 @@ def test_a_lane_does_not_depend_on_the_capacities_of_its_batch():
     np.testing.assert_array_equal(a.top_w[..., oa:], b.top_w[..., ob:])
     assert (a.top_w != 0).any()
     with pytest.raises(ValueError, match="too small.*options"):
-        T.stack_skills(parts, capacity=need._replace(options=need.options - 1))
+        S.stack_skills(parts, capacity=need._replace(options=need.options - 1))
 
 
 def test_a_lane_without_skills_gives_the_same_numbers_with_one_option_slot():
@@ -71,18 +76,18 @@ def test_a_lane_without_skills_gives_the_same_numbers_with_one_option_slot():
     the nearest-node search. A lane without skills gives the same numbers as at a larger capacity, where the step
     does both: records, states, variates and the top level's primitive columns, bit for bit (its c(s) is not
     tracked without skills)."""
-    cfg = dataclasses.replace(SMALL, n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400,
+    cfg = replace(SMALL, n_episodes=50, env=EnvParams(max_steps_in_episode=60), chunk_steps=400,
                               timeout_reset=True)
-    parts = [T.skills_from_snapshot(handmade_snapshot(2, n_options=6, skills=[]), i, cfg) for i in range(2)]
-    need = T.skills_capacity(parts)
+    parts = [S.skills_from_snapshot(handmade_snapshot(2, n_options=6, skills=[]), i, cfg) for i in range(2)]
+    need = S.skills_capacity(parts)
     assert need.options == 1 and P.lane_group(parts[0]) == P.NONE
     out = {}
     for name, cap in (("one", need), ("three", need._replace(options=3))):
-        skills = T.stack_skills(parts, capacity=cap)
-        agent = T.TaskAgent(cfg, cap.options)
+        skills = S.stack_skills(parts, capacity=cap)
+        agent = SA.SkillAgent(cfg, cap.options)
         assert agent.skill_free == (name == "one")
         st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in (3, 4)]), skills)
-        st = agent.run_chunk(agent.run_chunk(st, skills), skills)
+        st = L.chunk_for(agent)(L.chunk_for(agent)(st, skills), skills)
         out[name] = (jax.device_get(st), cap.options)
     (a, oa), (b, ob) = out["one"], out["three"]
     assert int(a.record.count.min()) >= 3 and (a.top_w != 0).any()
@@ -95,7 +100,7 @@ def test_a_lane_without_skills_gives_the_same_numbers_with_one_option_slot():
     np.testing.assert_array_equal(a.top_w[..., oa:], b.top_w[..., ob:])
 
 
-CFG = dataclasses.replace(SMALL, n_episodes=4, chunk_steps=300)
+CFG = replace(SMALL, n_episodes=4, chunk_steps=300)
 
 
 def _settings(tmp_path):
@@ -105,43 +110,43 @@ def _settings(tmp_path):
     for k, v in snaps.items():
         R.write_npz(tmp_path / f"{k}.npz", v)
     items = [it for k in snaps for it in P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k)]
-    parts = [T.skills_from_snapshot(snaps[k], i, CFG) for k in snaps for i in range(len(seeds[k]))]
-    cap = T.skills_capacity(parts)
+    parts = [S.skills_from_snapshot(snaps[k], i, CFG) for k in snaps for i in range(len(seeds[k]))]
+    cap = S.skills_capacity(parts)
     alone = {}
     for k in snaps:  # each setting alone, at the pool's option capacity (its numbers do not depend on it)
-        sk = T.stack_skills([T.skills_from_snapshot(snaps[k], i, CFG) for i in range(len(seeds[k]))],
+        sk = S.stack_skills([S.skills_from_snapshot(snaps[k], i, CFG) for i in range(len(seeds[k]))],
                             capacity=cap)
-        agent = T.TaskAgent(CFG, cap.options)
+        agent = SA.SkillAgent(CFG, cap.options)
         st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
-        st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
-        alone[k] = T.records_to_arrays(st.record)
+        p = CFG.protocol
+        st, _, _ = L.run_lanes(L.chunk_for(agent), st, sk, p.n_episodes, p.chunk_steps, p.step_cap, False, k)
+        alone[k] = PR.records_to_arrays(st.record)
     return items, cap, alone, seeds
 
 
 def _check(tmp_path, alone, seeds):
     for k, (lengths, tasks, solved) in alone.items():
         got = P.collect(CFG, k, seeds[k], tmp_path / k)
-        assert T.load_task_results(tmp_path / k).tasks.shape == tasks.shape and not list((tmp_path / k).glob("lane_*"))
+        assert PR.load_task_results(tmp_path / k).tasks.shape == tasks.shape and not list((tmp_path / k).glob("lane_*"))
         np.testing.assert_array_equal(got.steps_per_episode, lengths)
         np.testing.assert_array_equal(got.tasks, tasks)
         np.testing.assert_array_equal(got.solved, solved)
-        assert got.timings["lane_steps"] >= CFG.n_episodes * len(got.seeds)
+        assert got.timings["lane_steps"] >= CFG.protocol.n_episodes * len(got.seeds)
 
 
 def test_the_pool_gives_each_setting_what_it_gives_alone(tmp_path):
-    from imrl_jax.agents import flat as F
 
     items, cap, alone, seeds = _settings(tmp_path)
     assert cap.options == 9  # the settings' own capacities differ (9 and 5): the pool holds both
-    fcfg = F.FlatConfig(n_episodes=3, chunk_steps=300, env=CFG.env)
+    fcfg = flat_config(n_episodes=3, chunk_steps=300, env=CFG.protocol.env)
     flat = {"kind": "flat", "label": "flat", "seeds": [0, 1], "folder": str(tmp_path / "flat")}
     queue = P.WorkQueue.create(tmp_path, [*items[:2], flat, *items[2:]], cap)
     written = P.run_pool(CFG, queue, batch=2, progress=False, flat_config=fcfg)
     assert sorted(written) == sorted([str(tmp_path / "flat"), *(str(tmp_path / it["label"] / f"lane_{it['index']}.npz")
                                                                 for it in items)])
     _check(tmp_path, alone, seeds)
-    ref = F.run_flat(fcfg, [0, 1], progress=False)
-    np.testing.assert_array_equal(T.load_task_results(tmp_path / "flat").steps_per_episode, ref.steps_per_episode)
+    ref = RT.run_flat(fcfg, [0, 1], progress=False)
+    np.testing.assert_array_equal(PR.load_task_results(tmp_path / "flat").steps_per_episode, ref.steps_per_episode)
     assert queue.claim() is None
     with pytest.raises(ValueError, match="batch"):
         P.run_pool(CFG, queue, batch=0)
@@ -156,19 +161,20 @@ def test_batch_rows_keeps_copies_where_they_cost_less_than_a_compile():
     assert P.batch_rows(3, 0, 1e6, 1e-6, False, 6.0) == 3  # the first batch
 
 
-def test_a_batch_that_keeps_copies_of_a_lane_gives_each_setting_what_it_gives_alone(tmp_path, monkeypatch, capsys):
+def test_a_batch_that_keeps_copies_of_a_lane_gives_each_setting_what_it_gives_alone(tmp_path, monkeypatch, caplog):
     # A compile that costs more than any copy: every batch that loses a lane keeps its rows, with copies.
     monkeypatch.setattr(P, "COMPILE_S", 1e9)
+    caplog.set_level(logging.INFO, logger="imrl_jax.runtime.lane_pool")
     items, cap, alone, seeds = _settings(tmp_path)
     queue = P.WorkQueue.create(tmp_path, items, cap)
     P.run_pool(CFG, queue, batch=3, progress=True)
     _check(tmp_path, alone, seeds)
-    assert "(+1 copies)" in capsys.readouterr().out
+    assert "(+1 copies)" in caplog.text
 
 
 def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     items, cap, alone, seeds = _settings(tmp_path)
-    real, calls = T.TaskAgent.run_chunk, []
+    real, calls = L.Chunk.__call__, []
 
     def dying(self, st, consts, **kw):  # the 6th chunk never returns, as if the process were killed
         calls.append(1)
@@ -176,14 +182,14 @@ def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(self, st, consts, **kw)
 
-    monkeypatch.setattr(T.TaskAgent, "run_chunk", dying)
-    ckpt = tmp_path / "pool_first.pkl"
+    monkeypatch.setattr(L.Chunk, "__call__", dying)
+    ckpt = tmp_path / "pool_first.npz"
     with pytest.raises(KeyboardInterrupt):
         P.run_pool(CFG, P.WorkQueue.create(tmp_path, items, cap), batch=2, progress=False, checkpoint=ckpt,
                    checkpoint_every_s=0.0)
-    monkeypatch.setattr(T.TaskAgent, "run_chunk", real)
+    monkeypatch.setattr(L.Chunk, "__call__", real)
     (tmp_path / "other").mkdir()
-    (tmp_path / "other" / "pool_copy.pkl").write_bytes(ckpt.read_bytes())
+    (tmp_path / "other" / "pool_copy.npz").write_bytes(ckpt.read_bytes())
     resume, held = P.resume_items(tmp_path)
     assert resume == [{"kind": "resume", "file": str(ckpt)}] and held
     assert list(tmp_path.glob("*/lane_*.npz"))  # lanes finished before the interruption are kept
@@ -193,13 +199,13 @@ def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="no results"):
         P.collect(CFG, "a", seeds["a"], tmp_path / "a")
     queue = P.WorkQueue.create(tmp_path, [*resume, *rest], cap)
-    P.run_pool(CFG, queue, batch=2, progress=False, checkpoint=tmp_path / "pool_second.pkl")
+    P.run_pool(CFG, queue, batch=2, progress=False, checkpoint=tmp_path / "pool_second.npz")
     _check(tmp_path, alone, seeds)
-    assert not list(tmp_path.glob("pool_*.pkl"))  # the checkpoints are gone once their settings are written
+    assert not list(tmp_path.glob("pool_*.npz"))  # the checkpoints are gone once their settings are written
     # a pool of another config refuses the checkpoint
     other, _ = P.resume_items(tmp_path / "other")
     with pytest.raises(ValueError, match="another run"):
-        P.run_pool(dataclasses.replace(CFG, n_episodes=5), P.WorkQueue.create(tmp_path / "other", other, cap),
+        P.run_pool(replace(CFG, n_episodes=5), P.WorkQueue.create(tmp_path / "other", other, cap),
                    progress=False)
 
 
@@ -210,7 +216,7 @@ def test_a_worker_left_without_lanes_takes_half_of_the_other_workers_batch(tmp_p
 
     items, cap, alone, seeds = _settings(tmp_path)
     queue = P.WorkQueue.create(tmp_path, items, cap)
-    real, chunks = T.TaskAgent.run_chunk, {"A": 0}
+    real, chunks = L.Chunk.__call__, {"A": 0}
 
     def slow_a(self, st, consts, **kw):  # A's second chunk waits until B asks for lanes
         if threading.current_thread().name == "A":
@@ -221,24 +227,24 @@ def test_a_worker_left_without_lanes_takes_half_of_the_other_workers_batch(tmp_p
                 time.sleep(0.05)
         return real(self, st, consts, **kw)
 
-    monkeypatch.setattr(T.TaskAgent, "run_chunk", slow_a)
+    monkeypatch.setattr(L.Chunk, "__call__", slow_a)
     monkeypatch.setattr(P, "HAND_OVER_POLL_S", 0.0)
     written = {}
     a = threading.Thread(target=lambda: written.setdefault("A", P.run_pool(
-        CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_A.pkl", label="A")), name="A")
+        CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_A.npz", label="A")), name="A")
     a.start()
     for _ in range(600):  # until A holds every lane
         if not R.read_json(tmp_path / P.WorkQueue.FILE)["items"]:
             break
         time.sleep(0.05)
-    written["B"] = P.run_pool(CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_B.pkl",
+    written["B"] = P.run_pool(CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_B.npz",
                               label="B")
     a.join()
     n = len(items)
     # B ran the half A handed over (and perhaps, once done with it, a part of what A had left)
     assert len(written["B"]) >= n // 2 and len(written["A"]) >= 1 and len(written["A"]) + len(written["B"]) == n
     _check(tmp_path, alone, seeds)
-    assert not list(tmp_path.glob("pool_*.pkl"))  # hand-over file and checkpoints gone
+    assert not list(tmp_path.glob("pool_*.npz"))  # hand-over file and checkpoints gone
     data = R.read_json(tmp_path / P.WorkQueue.FILE)
     assert data["workers"] == {} and data["wanted"] == [] and data["items"] == []
     # Alone, a worker with nothing to run does not wait.
@@ -247,8 +253,8 @@ def test_a_worker_left_without_lanes_takes_half_of_the_other_workers_batch(tmp_p
 
 
 def test_the_queue_hands_out_each_item_once_and_resume_items_only_when_asked(tmp_path):
-    cap = T.Capacity(64, 9, 4, 8)
-    items = [{"kind": "resume", "file": "x.pkl"}, {"kind": "setting", "label": "a"}, {"kind": "flat", "label": "f"}]
+    cap = S.Capacity(64, 9, 4, 8)
+    items = [{"kind": "resume", "file": "x.npz"}, {"kind": "setting", "label": "a"}, {"kind": "flat", "label": "f"}]
     one, two = P.WorkQueue.create(tmp_path, items, cap), P.WorkQueue(tmp_path)
     assert two.capacity == cap
     assert one.claim(resume_ok=False)["label"] == "a"
@@ -267,30 +273,32 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
     parts, items, caps, alone = {}, [], {}, {}
     for k, snap in snaps.items():
         R.write_npz(tmp_path / f"{k}.npz", snap)
-        parts[k] = [T.skills_from_snapshot(snap, i, CFG) for i in range(len(seeds[k]))]
+        parts[k] = [S.skills_from_snapshot(snap, i, CFG) for i in range(len(seeds[k]))]
         items += P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k, [P.lane_group(p) for p in parts[k]])
     assert [it["group"] for it in items] == [P.MANY] + [P.FEW] * 2 + [P.NONE]
     for g in (P.MANY, P.FEW, P.NONE):
-        caps[g] = T.skills_capacity([p for k in snaps for p in parts[k] if P.lane_group(p) == g])
+        caps[g] = S.skills_capacity([p for k in snaps for p in parts[k] if P.lane_group(p) == g])
     assert caps[P.NONE].options == 1 < caps[P.FEW].options == 3 < caps[P.MANY].options  # exploration, two skills
     for k in snaps:  # each setting alone (at its group's capacity: the pool's shapes, so compiled once)
         cap = caps[P.lane_group(parts[k][0])]
-        sk = T.stack_skills(parts[k], capacity=cap)
-        agent = T.TaskAgent(CFG, cap.options)
+        sk = S.stack_skills(parts[k], capacity=cap)
+        agent = SA.SkillAgent(CFG, cap.options)
         st = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds[k]]), sk)
-        st, _, _ = T.run_lanes(agent.run_chunk, st, sk, CFG.n_episodes, CFG.chunk_steps, T.step_cap(CFG), False, k)
-        alone[k] = T.records_to_arrays(st.record)
+        p = CFG.protocol
+        st, _, _ = L.run_lanes(L.chunk_for(agent), st, sk, p.n_episodes, p.chunk_steps, p.step_cap, False, k)
+        alone[k] = PR.records_to_arrays(st.record)
     with pytest.raises(ValueError, match="no capacity for the lane groups"):
         P.WorkQueue.create(tmp_path / "bad", items, {P.MANY: caps[P.MANY]})
 
-    real, calls = T.TaskAgent.run_chunk, []
+    real, calls = L.Chunk.__call__, []
 
     def spy(self, st, consts, **kw):
         n_skills = np.asarray(consts.table.option_valid)[:, 1:].sum(axis=1)
-        calls.append((self.n_options, tuple(np.where(n_skills == 0, P.NONE, np.where(n_skills < 4, P.FEW, P.MANY)))))
+        groups = np.where(n_skills == 0, P.NONE, np.where(n_skills < 4, P.FEW, P.MANY))
+        calls.append((self.agent.n_options, tuple(groups)))
         return real(self, st, consts, **kw)
 
-    monkeypatch.setattr(T.TaskAgent, "run_chunk", spy)
+    monkeypatch.setattr(L.Chunk, "__call__", spy)
     queue = P.WorkQueue.create(tmp_path, items, caps)
     assert queue.capacities == caps and queue.capacity.options == caps[P.MANY].options
     P.run_pool(CFG, queue, batch=2, progress=False)

@@ -1,8 +1,10 @@
 """Linear forms of the octopus learners against plain numpy."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from imrl_jax.learn import es, linear
@@ -20,6 +22,42 @@ def test_policy_is_tanh_of_a_linear_map_with_bias():
     assert linear.n_policy_params(d, a) == 297
     with pytest.raises(ValueError, match="multiple of state_dim"):
         linear.policy(jnp.zeros(11), jnp.zeros(4))
+    with pytest.raises(AssertionError):  # a batch of parameter vectors would silently act as extra action rows
+        linear.policy(jnp.zeros((2, 10)), jnp.zeros(4))
+
+
+def _q_update_closed_form(w, state, option, target, lr):
+    """The step as written before optax: w_o += lr · (y − Q(s, o)) · (s, 1)."""
+    x = jnp.concatenate([state, jnp.ones((1,), state.dtype)])
+    err = target - w[option] @ x
+    return w.at[option].add(lr * err * x)
+
+
+def test_q_update_is_sgd_on_the_td_loss_and_matches_the_closed_form():
+    rng = np.random.default_rng(3)
+    step = jax.jit(linear.q_update)
+    reference = jax.jit(_q_update_closed_form)
+
+    @jax.jit
+    def sgd_step(w, s, o, y, lr):
+        opt = optax.sgd(lr)
+        return linear.q_step(opt, opt.init(w), w, s, o, y)[0]
+
+    for _ in range(50):
+        w = jnp.asarray(rng.normal(size=(4, 6)), jnp.float32)
+        s = jnp.asarray(rng.random(5), jnp.float32)
+        o, y, lr = int(rng.integers(4)), jnp.float32(rng.normal()), jnp.float32(rng.random())
+        new = step(w, s, o, y, lr)
+        chex.assert_shape(new, (4, 6))
+        chex.assert_type(new, jnp.float32)
+        # equal to float32 rounding: optax rounds (y − Q)·x before the product with lr (docstring of q_update)
+        chex.assert_trees_all_close(new, reference(w, s, o, y, lr), rtol=1e-6, atol=1e-6)
+        rows = np.arange(4) != o
+        np.testing.assert_array_equal(np.asarray(new)[rows], np.asarray(w)[rows])  # other rows exactly unchanged
+        # q_update is optax.sgd through q_step, bit for bit
+        chex.assert_trees_all_equal(new, sgd_step(w, s, o, y, lr))
+    with pytest.raises(AssertionError):  # a batch of states would broadcast into a (B, n_options) answer
+        linear.q_values(w, jnp.zeros((3, 5)))
 
 
 def test_q_values_and_update_match_numpy():

@@ -1,7 +1,8 @@
-"""The 2D multi-valley domain against an independent scalar reference written from ALGORITHMS.md §1."""
+"""The 2D multi-valley domain against an independent scalar reference written from docs/multivalley.md."""
 
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -138,7 +139,8 @@ def test_step_obs_and_state_match_reference(env):
         a = int(rng.integers(4))
         obs, st, *_ = env.step(jax.random.PRNGKey(k), make_state(pos[k], vel[k]), a, env.default_params)
         want = ref_step(*map(float, (*pos[k], *vel[k])), a)
-        assert obs.dtype == jnp.float32 and obs.shape == (4,)
+        chex.assert_shape(obs, (4,))
+        chex.assert_type(obs, jnp.float32)
         np.testing.assert_allclose(np.asarray(obs), want, atol=2e-6)
         np.testing.assert_array_equal(np.asarray(obs), np.concatenate([st.position, st.velocity]))
         assert int(st.time) == 1
@@ -415,6 +417,8 @@ def test_concrete_bad_input_raises(env):
     s = make_state((0.1, 0.2), (0.0, 0.0))
     with pytest.raises(ValueError, match="action"):
         env.step(jax.random.PRNGKey(0), s, 4, env.default_params)
+    with pytest.raises(AssertionError):  # one action per car: a vector would turn the car into a batch of cars
+        env.step(jax.random.PRNGKey(0), s, jnp.array([0, 1]), env.default_params)
     for bad in (12, -2, True):
         with pytest.raises(ValueError, match="task"):
             env.reset(jax.random.PRNGKey(0), env.default_params, bad)

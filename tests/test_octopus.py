@@ -3,6 +3,7 @@ reference, area conservation, finiteness, jit/vmap agreement and the gymnasium a
 
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -226,7 +227,8 @@ def batch_rollout():
 
 def test_float32_batch_finite_and_dtype(batch_rollout):
     env, params, keys, state, actions, (obs, states, reward, term, trunc) = batch_rollout
-    assert obs.dtype == jnp.float32 and obs.shape == (12, 16, 98)
+    chex.assert_shape(obs, (12, 16, 98))
+    chex.assert_type(obs, jnp.float32)
     assert bool(jnp.all(jnp.isfinite(obs)))
     assert bool(jnp.all(reward == 0.0)) and not bool(jnp.any(term)) and not bool(jnp.any(trunc))
 
@@ -339,3 +341,12 @@ def test_gym_check_env_and_errors():
     full.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         full.step(np.zeros(3, np.float32))
+
+
+def test_step_takes_one_arm():
+    """A batch of arms goes through vmap: passed whole, `pack` would flatten it into one wrong integrator vector."""
+    env = OctopusArm()
+    _, st = env.reset(KEY, env.default_params)
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), st)
+    with pytest.raises(AssertionError):
+        env.step(KEY, batch, jnp.zeros(3, jnp.float32), env.default_params)

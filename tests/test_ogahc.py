@@ -1,4 +1,4 @@
-"""OGAHC (ALGORITHMS.md §3): small graphs with known answers, an independent brute-force reference, constraints
+"""OGAHC (docs/ogahc.md): small graphs with known answers, an independent brute-force reference, constraints
 across invocations, and the multi-valley acceptance test."""
 
 from __future__ import annotations

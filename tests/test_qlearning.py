@@ -123,3 +123,13 @@ def test_epsilon_greedy_from_given_variates_matches_a_plain_reference():
         us = jnp.asarray([0.0, 0.5, np.nextafter(np.float32(1), np.float32(0))], jnp.float32)
         got = [int(ql.uniform_int(x, n)) for x in us]
         assert got == [0, n // 2, n - 1]
+
+
+def test_epsilon_greedy_u_refuses_variates_of_the_wrong_length():
+    """u must be (n + 1,): a (2,) u would broadcast one tie-breaker over all choices instead of failing."""
+    q = jnp.zeros(4)
+    for u in (jnp.zeros(2), jnp.zeros(4), jnp.zeros(6)):
+        with pytest.raises(AssertionError):
+            ql.epsilon_greedy_u(u, q, 0.1)
+    with pytest.raises(AssertionError):
+        ql.epsilon_greedy_u(jnp.zeros(5), q, 0.1, jnp.ones(1, bool))  # a mask per choice

@@ -1,33 +1,23 @@
-"""experiments/skill_energy.py: the cross-axis energy per skill, on a hand-made log against a scalar reference."""
+"""imrl_jax.analysis.skill_energy: the cross-axis energy per skill, on a hand-made log against a scalar reference."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import jax
 import numpy as np
 from test_tasks import ADJACENT, SMALL, handmade_snapshot
 
-from imrl_jax.agents import tasks as T
+from imrl_jax.agents import skills as S
+from imrl_jax.analysis import skill_energy
 from imrl_jax.envs.multivalley import MultiValley
 
 ENV = MultiValley(2)
 
 
-def _script():
-    path = Path(__file__).resolve().parents[1] / "experiments" / "skill_energy.py"
-    spec = importlib.util.spec_from_file_location("skill_energy", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_cross_axis_energy_averages_the_other_axis_while_a_skill_runs_in_its_source_valley():
-    mod = _script()
     # skills: slots 1..8 are ADJACENT, slot 9 a diagonal pair (0 -> 3), which has no single axis
     snap = handmade_snapshot(1, skills=[*ADJACENT, (0, 3)])
     # one lane's table as the script reads it (`main`: a row of the stacked skills)
-    table = jax.tree.map(lambda x: np.asarray(x[0]), T.stack_skills([T.skills_from_snapshot(snap, 0, SMALL)]).table)
+    table = jax.tree.map(lambda x: np.asarray(x[0]), S.stack_skills([S.skills_from_snapshot(snap, 0, SMALL)]).table)
     rng = np.random.default_rng(0)
     c0, c1 = ENV.centres_1d[0], ENV.centres_1d[1]
     g = ENV.default_params.gravity
@@ -45,7 +35,7 @@ def test_cross_axis_energy_averages_the_other_axis_while_a_skill_runs_in_its_sou
         vel.append(rng.uniform(-0.03, 0.03, (n, 2)))
         choice.append(np.full(n, o))
     pos, vel, choice = (np.concatenate(x).astype(np.float32) for x in (pos, vel, choice))
-    per, mean = mod.cross_axis_energy(ENV, table, pos, vel, choice.astype(np.int32), min_steps=200)
+    per, mean = skill_energy.cross_axis_energy(ENV, table, pos, vel, choice.astype(np.int32), min_steps=200)
 
     def energy(p, v):  # scalar reference: ½ v² + (g/3)(sin 3p + 1)
         return 0.5 * v * v + g / 3.0 * (math.sin(3.0 * p) + 1.0)

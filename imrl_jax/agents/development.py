@@ -2,7 +2,8 @@
 with only the exploration option, grows an IFIGE graph, discovers skills with OGAHC every 5 000 steps, and chooses
 between exploring and practising skills by novelty or prediction error.
 
-The loop (spec DESIGN.md):
+The loop (`run_development`, one process; `imrl_jax.runtime.development.develop` splits the seeds over
+processes and caches finished runs):
 
     carry  = init_agent(keys)                          pytree with a leading seed axis (device)
     graphs = [IFIGE(...) for each seed]                host objects
@@ -25,8 +26,8 @@ One agent step, for one seed (all of it inside the scan):
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -39,7 +40,7 @@ import numpy as np
 from flax import struct
 from scipy.spatial import cKDTree
 
-from imrl_jax.analysis import results as results_io
+from imrl_jax import files
 from imrl_jax.config import from_dict, to_dict
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
@@ -52,6 +53,8 @@ from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
 from imrl_jax.motivation import base as motivation_base
 from imrl_jax.motivation.novelty import NoveltyConfig
 from imrl_jax.motivation.prediction_error import PredictionErrorConfig
+
+log = logging.getLogger(__name__)
 
 # Metric names with a (seed, window) layout in Results.metrics.
 WINDOW_METRICS = (
@@ -73,13 +76,13 @@ class OGAHCConfig:
     linkage: str = "random_walk"  # §3.2.2: random-walk crossing probability for the multi-valley
     psi: float | None = None  # §4.1.2: ψ = −0.075; None = the linkage's default in imrl_jax.graph.ogahc
     period: int = 5_000  # §4.1.2: skill discovery every 5 000 steps
-    min_cluster_size: int = 40  # [D] ALGORITHMS.md §3 says 20; 40 is more robust (docs/ogahc.md study)
+    min_cluster_size: int = 40  # [D] 40 rather than 20: more robust (docs/ogahc.md study)
     absorb_fragments: bool = True  # [D] skills see fragment nodes as part of the nearest established cluster
 
 
 @dataclasses.dataclass(frozen=True)
 class DevelopmentConfig:
-    """The developmental period; defaults are the paper's multi-valley values (ALGORITHMS.md §7)."""
+    """The developmental period; defaults are the paper's multi-valley values (docs/learn.md)."""
 
     total_steps: int = 150_000  # §4.1.2 / Fig. 5: 1.5·10⁵ developmental steps
     motivation: str = "novelty"  # §3.3: "novelty" or "prediction_error"
@@ -424,21 +427,16 @@ def run_development(
     progress: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_every: int | None = 25_000,
-    processes: int = 1,
     label: str | None = None,
 ) -> Results:
     """Run the developmental period for every seed (vmapped) and return its metrics.
 
     out: a folder for config.json, metrics.npz and the snapshots (snapshot_<step>.npz) — written atomically.
-    checkpoint_every: with `out`, the whole run state is written to out/checkpoint.pkl every this many steps
+    checkpoint_every: with `out`, the whole run state is written to out/checkpoint.npz every this many steps
     (rounded to chunks; None or 0: never). A run started again on the same folder with the same config and seeds
     continues from the checkpoint and gives the same results as an uninterrupted run; the checkpoint is deleted
-    when the run finishes. It is a pickle: only resume from folders you wrote yourself.
-    processes: split the seeds into this many contiguous groups, each run in a process of its own pinned to one
-    CPU core with single-threaded XLA (`imrl_jax.runtime.map_on_cores`), and merge the results; the same numbers
-    as one process (each seed's run does not depend on the others in its batch). With `out`, each group runs in
-    out/parts/<seeds>/ (its own checkpoint) and the merged results and snapshots are written to `out`. For CPUs;
-    `processes_for(n_seeds)` gives one per core. Not with `callback`.
+    when the run finishes. It is plain data (npz and JSON, `imrl_jax.files`), never a pickle.
+    One process, the seeds vmapped; `imrl_jax.runtime.development.develop` splits them over processes.
     label: the progress lines' tag (default: the motivation).
     """
     seeds = [int(s) for s in seeds]
@@ -446,12 +444,6 @@ def run_development(
         raise ValueError("seeds must not be empty")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {seeds}")
-    if not isinstance(processes, int) or processes < 1:
-        raise ValueError(f"processes must be a positive int, got {processes!r}")
-    if processes > 1 and len(seeds) > 1:
-        if callback is not None:
-            raise ValueError("callback runs in this process: use processes=1 with a callback")
-        return _run_in_processes(config, seeds, out, progress, checkpoint_every, min(processes, len(seeds)))
     tag = label or config.motivation
     c = config
     agent = DevelopmentAgent(c)
@@ -482,18 +474,20 @@ def run_development(
     workers = max(1, min(n, os.cpu_count() or 1))
     start_chunk = 0
     ckpt_path = folder / CHECKPOINT_FILE if folder is not None else None
+    if folder is not None and (folder / LEGACY_CHECKPOINT_FILE).exists():
+        log.warning("[development %s] ignoring %s: checkpoints of this format are pickles and are never loaded",
+                    tag, folder / LEGACY_CHECKPOINT_FILE)
     if ckpt_path is not None and ckpt_path.exists():
-        ck = _load_checkpoint(ckpt_path, c, seeds)
+        ck, tree = files.read_checkpoint(ckpt_path, _signature(c, seeds), template={"carry": carry, "tables": tables},
+                                         classes={"Partition": Partition})
         start_chunk = ck["steps_done"] // c.chunk_steps
-        carry = shard(jax.tree.map(jnp.asarray, ck["carry"]))
-        tables = shard(jax.tree.map(jnp.asarray, ck["tables"]))
+        carry = shard(jax.tree.map(jnp.asarray, tree["carry"]))
+        tables = shard(jax.tree.map(jnp.asarray, tree["tables"]))
         graphs = [IFIGE.from_arrays(d) for d in ck["graphs"]]
         partitions, slots, skill_lists = ck["partitions"], ck["slots"], ck["skill_lists"]
         win_sums, chunk_vals, graphs_kept, timings = ck["win_sums"], ck["chunk_vals"], ck["graphs_kept"], ck["timings"]
-        for k in CHUNK_METRICS:  # a checkpoint written before a metric existed: zeros for the chunks done
-            chunk_vals.setdefault(k, [[0] * n for _ in chunk_vals["n_nodes"]])
         if progress:
-            print(f"[development {tag}] resuming {folder} at step {ck['steps_done']}", flush=True)
+            log.info("[development %s] resuming %s at step %d", tag, folder, ck["steps_done"])
     for chunk in range(start_chunk, n_chunks):
         installed = np.zeros(n, int)
         tc = time.perf_counter()
@@ -549,26 +543,22 @@ def run_development(
                 chunk_vals[k].append([len(x) for x in skill_lists])
 
         if folder is not None and steps_done in c.snapshot_steps:
-            save_snapshot(folder / f"snapshot_{steps_done}.npz", agent, carry, tables, slots, graphs, partitions)
+            save_snapshot(folder / f"snapshot_{steps_done}.npz", agent, carry, tables, slots, graphs, partitions,
+                          steps_done)
         if progress:
             sr = win_sums["successes"][-1][:, :, 1:].sum() / max(
                 1, win_sums["successes"][-1][:, :, 1:].sum() + win_sums["failures"][-1][:, :, 1:].sum()
             )
-            print(
-                f"[development {tag}] step {steps_done:>7d}/{c.total_steps}  "
-                f"nodes {np.mean(chunk_vals['n_nodes'][-1]):6.1f}  skills {np.mean(chunk_vals['n_skills'][-1]):4.1f}"
-                f"  success {sr:4.2f}  ({time.perf_counter() - t0:6.1f} s)",
-                flush=True,
-            )
+            log.info("[development %s] step %7d/%d  nodes %6.1f  skills %4.1f  success %4.2f  (%6.1f s)", tag,
+                     steps_done, c.total_steps, np.mean(chunk_vals["n_nodes"][-1]),
+                     np.mean(chunk_vals["n_skills"][-1]), sr, time.perf_counter() - t0)
         if (ckpt_path is not None and checkpoint_every and steps_done < c.total_steps
                 and steps_done % (-(-checkpoint_every // c.chunk_steps) * c.chunk_steps) == 0):
-            results_io.write_checkpoint(ckpt_path, {
-                "config": c.to_dict(), "seeds": seeds, "steps_done": steps_done,
-                "carry": jax.device_get(carry), "tables": jax.device_get(tables),
-                "graphs": [g.to_arrays() for g in graphs], "partitions": partitions, "slots": slots,
-                "skill_lists": skill_lists, "win_sums": win_sums, "chunk_vals": chunk_vals,
+            files.write_checkpoint(ckpt_path, _signature(c, seeds), {
+                "steps_done": steps_done, "graphs": [g.to_arrays() for g in graphs], "partitions": partitions,
+                "slots": slots, "skill_lists": skill_lists, "win_sums": win_sums, "chunk_vals": chunk_vals,
                 "graphs_kept": graphs_kept, "timings": timings,
-            })
+            }, tree={"carry": carry, "tables": tables})
         if callback is not None:
             callback({"step": steps_done, "carry": carry, "graphs": graphs, "partitions": partitions})
 
@@ -587,16 +577,6 @@ def run_development(
     return res
 
 
-def processes_for(n_seeds: int) -> int:
-    """For `run_development(processes=)`: on JAX's CPU backend one process per core this process may use, at most
-    one per seed; on an accelerator 1 (all seeds in one vmapped batch there)."""
-    from imrl_jax.runtime import cpu_cores
-
-    if jax.default_backend() != "cpu" or not hasattr(os, "sched_setaffinity"):
-        return 1
-    return max(1, min(n_seeds, len(cpu_cores())))
-
-
 def chunk_rate(res: Results) -> float:
     """Agent steps/s of the jitted chunks after the first (which compiles), summed over the seeds — and over the
     parts of a run split across processes, which run side by side."""
@@ -605,99 +585,13 @@ def chunk_rate(res: Results) -> float:
     return float(sum(p["n_seeds"] * steps / p["chunks_s"] if p["chunks_s"] > 0 else np.nan for p in parts))
 
 
-def _run_part(config: DevelopmentConfig, seeds: list[int], out: Path | None, progress: bool,
-              checkpoint_every: int | None, label: str) -> Results:
-    """One group of `_run_in_processes` (in its worker): reuse a finished part, else run (or resume) it."""
-    if out is not None and results_io.is_finished(out):
-        res = load_results(out)
-        if res.seeds == seeds and res.config.to_dict() == config.to_dict():
-            return res
-    return run_development(config, seeds, out=out, progress=progress, checkpoint_every=checkpoint_every,
-                           label=label)
+CHECKPOINT_FILE = "checkpoint.npz"
+LEGACY_CHECKPOINT_FILE = "checkpoint.pkl"  # written by earlier versions; never read
 
 
-def _run_in_processes(config, seeds, out, progress, checkpoint_every, processes) -> Results:
-    from imrl_jax.runtime import map_on_cores
-
-    t0 = time.perf_counter()
-    groups = [[int(x) for x in g] for g in np.array_split(np.asarray(seeds), processes)]
-    folder = Path(out) if out is not None else None
-    part_dirs = [folder / "parts" / f"s{g[0]}-{g[-1]}x{len(g)}" if folder is not None else None for g in groups]
-    calls = [((config, g, d, progress, checkpoint_every, f"{config.motivation} seeds {g[0]}-{g[-1]}"), {})
-             for g, d in zip(groups, part_dirs, strict=True)]
-    parts = map_on_cores(_run_part, calls)
-    res = merge_results(parts)
-    res.timings["total_s"] = time.perf_counter() - t0
-    if folder is not None:
-        for step in config.snapshot_steps:
-            name = f"snapshot_{step}.npz"
-            if all((d / name).exists() for d in part_dirs):
-                results_io.write_npz(folder / name, merge_snapshots([load_snapshot(d / name) for d in part_dirs]))
-        res.folder = folder
-        save_results(res, folder)
-        shutil.rmtree(folder / "parts", ignore_errors=True)
-        (folder / CHECKPOINT_FILE).unlink(missing_ok=True)  # of an earlier one-process try of this run, now done
-    return res
-
-
-def merge_results(parts: Sequence[Results]) -> Results:
-    """Results of runs of one config on disjoint seed groups, as one run over all their seeds (in order).
-
-    Timings: each phase's longest part (the parts run side by side), with every part's own under "parts"."""
-    first = parts[0]
-    for p in parts[1:]:
-        if p.config.to_dict() != first.config.to_dict():
-            raise ValueError("merge_results: the parts were run with different configs")
-    graphs: dict[int, list[dict[str, np.ndarray]]] = {}
-    for p in parts:
-        for step, recs in p.graphs.items():
-            graphs.setdefault(step, []).extend(recs)
-    phases = ("compile_s", "chunks_s", "ifige_s", "ogahc_s", "total_s")
-    timings: dict[str, Any] = {k: max(float(p.timings.get(k, 0.0)) for p in parts) for k in phases}
-    timings["parts"] = [{**{k: v for k, v in p.timings.items() if k != "parts"}, "n_seeds": len(p.seeds)}
-                        for p in parts]
-    return Results(
-        config=first.config, seeds=[s for p in parts for s in p.seeds], steps=first.steps,
-        chunk_steps=first.chunk_steps,
-        metrics={k: np.concatenate([p.metrics[k] for p in parts]) for k in first.metrics},
-        per_skill={k: np.concatenate([p.per_skill[k] for p in parts]) for k in first.per_skill},
-        graphs=graphs, final_skills=[sk for p in parts for sk in p.final_skills], timings=timings,
-    )
-
-
-_PER_SEED_KEYS = ("ifige/", "labels/", "slots/")  # "<prefix><seed index>[/<name>]"; the rest has a seed axis
-
-
-def merge_snapshots(parts: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """Snapshots (dicts of arrays, as `load_snapshot` returns) of disjoint seed groups as one snapshot."""
-    merged: dict[str, np.ndarray] = {}
-    offset = 0
-    for part in parts:
-        n = int(part["n_seeds"])
-        for k, v in part.items():
-            prefix = next((p for p in _PER_SEED_KEYS if k.startswith(p)), None)
-            if prefix is not None:
-                i, _, rest = k[len(prefix):].partition("/")
-                merged[f"{prefix}{int(i) + offset}" + (f"/{rest}" if rest else "")] = v
-        offset += n
-    for k in parts[0]:
-        if k != "n_seeds" and not k.startswith(_PER_SEED_KEYS):
-            merged[k] = np.concatenate([p[k] for p in parts])
-    merged["n_seeds"] = np.asarray(offset)
-    return merged
-
-
-CHECKPOINT_FILE = "checkpoint.pkl"
-
-
-def _load_checkpoint(path: Path, config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
-    ck = results_io.read_checkpoint(path)
-    if ck["config"] != config.to_dict() or list(ck["seeds"]) != list(seeds):
-        raise ValueError(
-            f"{path} belongs to another run (its config or seeds differ from this one); delete it or use another "
-            "output folder"
-        )
-    return ck
+def _signature(config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
+    """What a checkpoint must match to be resumed: the config and the seeds."""
+    return {"config": config.to_dict(), "seeds": list(seeds)}
 
 
 def _metrics(win_sums, chunk_vals, window: int):
@@ -726,9 +620,9 @@ def _metrics(win_sums, chunk_vals, window: int):
 def save_results(res: Results, folder: Path) -> None:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    results_io.write_json(folder / results_io.CONFIG_FILE, {
+    files.write_json(folder / files.CONFIG_FILE, {
         "config": res.config.to_dict(), "seeds": res.seeds, "timings": res.timings,
-        "final_skills": [[list(p) for p in sk] for sk in res.final_skills], "run": results_io.run_info(),
+        "final_skills": [[list(p) for p in sk] for sk in res.final_skills], "run": files.run_info(),
     })
     arrays = {f"metric/{k}": v for k, v in res.metrics.items()}
     arrays.update({f"per_skill/{k}": v for k, v in res.per_skill.items()})
@@ -738,12 +632,12 @@ def save_results(res: Results, folder: Path) -> None:
         for i, rec in enumerate(recs):
             for k, v in rec.items():
                 arrays[f"graph/{step}/{i}/{k}"] = v
-    results_io.write_npz(folder / results_io.METRICS_FILE, arrays)
+    files.write_npz(folder / files.METRICS_FILE, arrays)
 
 
-def save_snapshot(path, agent, carry, tables, slots, graphs, partitions) -> None:
+def save_snapshot(path, agent, carry, tables, slots, graphs, partitions, step: int | None = None) -> None:
     """The agent at one step (for the task phase): skill tables, option and top-level values, CMAC offsets, slot
-    map, graphs and partitions — plain arrays with a leading seed axis where they have one."""
+    map, graphs and partitions — plain arrays with a leading seed axis where they have one (`files.Snapshot`)."""
     arrays: dict[str, np.ndarray] = {}
     host = jax.device_get({
         "option_w": carry.option_w, "option_offsets": carry.option_cmac.offsets,
@@ -759,19 +653,14 @@ def save_snapshot(path, agent, carry, tables, slots, graphs, partitions) -> None
             arrays[f"labels/{i}"] = np.asarray(p.labels)
         arrays[f"slots/{i}"] = np.asarray([[a, b, s] for (a, b), s in sl.items()], np.int32).reshape(-1, 3)
     arrays["n_seeds"] = np.asarray(len(graphs))
-    results_io.write_npz(path, arrays)
-
-
-def load_snapshot(path) -> dict[str, np.ndarray]:
-    """Read a snapshot written by `run_development` (plain arrays, no pickles)."""
-    return results_io.read_npz(path)
+    files.save_snapshot(path, arrays, step)
 
 
 def load_results(folder: str | Path) -> Results:
     """Read a results folder written by `run_development` (plain JSON and npz)."""
     folder = Path(folder)
-    meta = results_io.read_json(folder / results_io.CONFIG_FILE)
-    arrays = results_io.read_npz(folder / results_io.METRICS_FILE)
+    meta = files.read_json(folder / files.CONFIG_FILE)
+    arrays = files.read_npz(folder / files.METRICS_FILE)
     metrics = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("metric/")}
     per_skill = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("per_skill/")}
     graphs: dict[int, list[dict[str, np.ndarray]]] = {}
@@ -788,20 +677,3 @@ def load_results(folder: str | Path) -> Results:
         final_skills=[[tuple(p) for p in sk] for sk in meta["final_skills"]], timings=meta["timings"],
         folder=folder,
     )
-
-
-def run_or_load(config: DevelopmentConfig, seeds: Sequence[int], root: str | Path = "results/development",
-                progress: bool = True, processes: int = 1) -> Results:
-    """Results of (config, seeds) from `root/<config-hash>-s<seeds>/` if finished there, else run and save them."""
-    from imrl_jax.config import config_hash
-
-    seeds = [int(s) for s in seeds]
-    tag = f"{config_hash(config)}-s{seeds[0]}-{seeds[-1]}x{len(seeds)}"
-    folder = Path(root) / tag
-    if results_io.is_finished(folder):
-        res = load_results(folder)
-        if res.seeds == seeds:
-            if progress:
-                print(f"[development {config.motivation}] loaded finished run from {folder}", flush=True)
-            return res
-    return run_development(config, seeds, out=folder, progress=progress, processes=processes)

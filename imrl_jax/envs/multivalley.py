@@ -1,4 +1,4 @@
-"""The 2D multi-valley domain (paper §4.1.1; decisions in spec ALGORITHMS.md §1).
+"""The 2D multi-valley domain (paper §4.1.1; decisions in docs/multivalley.md).
 
 A car on the surface h(x, y) = sin(3x) + sin(3y): a two-dimensional mountain car with n × n valleys. Pure,
 jittable and vmappable: `reset(key, params, task)` and `step(key, state, action, params)`, no auto-reset.
@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,7 +38,7 @@ class EnvState:
 @struct.dataclass
 class EnvParams:
     thrust: float = 0.001  # §4.1.1: each action adds ±0.001 per axis
-    gravity: float = 0.004  # §4.1.1: 0.004 cos(3p) per axis (subtracted, ALGORITHMS.md §1)
+    gravity: float = 0.004  # §4.1.1: 0.004 cos(3p) per axis (subtracted, docs/multivalley.md)
     max_speed: float = 0.07  # §4.1.1: |v| ≤ 0.07 per axis
     floor_half_width: float = 2.0 * math.pi / 15.0  # footnote 2: floor = centre ± 2π/15
     goal_speed: float = 0.03  # §4.1.3: task solved when ‖v‖₂ ≤ 0.03 in the target floor
@@ -217,6 +218,8 @@ class MultiValley:
         del key  # the dynamics are deterministic
         if isinstance(action, int | np.integer) and not 0 <= action < self.n_actions:
             raise ValueError(f"action must be in 0..{self.n_actions - 1} (NW, NE, SW, SE), got {action!r}")
+        # one action per car: an action vector for one car would broadcast the car into a batch of cars
+        chex.assert_shape(action, state.position.shape[:-1])
         position, velocity, valid = self.physics(state.position, state.velocity, action, params)
         time = state.time + 1
         in_task = state.task >= 0

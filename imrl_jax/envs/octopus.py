@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -515,6 +516,9 @@ class OctopusArm:
         """One environment step (25 RK4 sub-steps): returns (obs, state, reward, terminated, truncated, info);
         never resets. The target is tested once, after integration (OCTOPUS.md §5)."""
         del key  # the dynamics are deterministic
+        # one arm (vmap for many): `pack` would flatten a batch of arms into one wrong integrator vector
+        chex.assert_shape([state.pos, state.vel], (2, self.n_compartments, 2))
+        chex.assert_rank([state.theta, state.omega], 0)
         u, invalid = self.muscle_activations(action)
         act = u.T.astype(state.pos.dtype)  # (3, N)
         y = self._integrator(params.n_substeps)(self.pack(state), act, _phys(params))

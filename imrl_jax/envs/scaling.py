@@ -1,4 +1,4 @@
-"""The agent's view of a state: scaled to [0, 1] per dimension from the domain's bounds (ALGORITHMS.md §0)."""
+"""The agent's view of a state: scaled to [0, 1] per dimension from the domain's bounds (docs/multivalley.md)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Force-based Iterative Graph Estimation, FIGE: the batch method of the paper's Algorithm 1 (§3.2.1).
 
-Decisions (ALGORITHMS.md §2): INITIALIZE is greedy farthest-point selection over the start states s (the first
+Decisions (docs/graph.md): INITIALIZE is greedy farthest-point selection over the start states s (the first
 point drawn with `key`); α_i = α_0 (1 − i/K) decreases linearly from α_0 = 0.5 towards 0 over the K iterations;
 an empty set gives a zero force: F_S[v] = 0 when no s has v as nearest node, and F_G uses the mean of whichever
 of T→(v), T←(v) is non-empty (0 when both are empty) — the same rule as IFIGE. Edge weights are the empirical
@@ -24,7 +24,7 @@ from imrl_jax.graph.transition_graph import TransitionGraph
 
 @dataclasses.dataclass(frozen=True)
 class FIGEConfig:
-    """Batch FIGE parameters (Alg. 1; the schedule is ALGORITHMS.md §2 [D])."""
+    """Batch FIGE parameters (Alg. 1; the schedule is docs/graph.md [D])."""
 
     n_iterations: int = 30  # K = 30 iterations [D]
     alpha0: float = 0.5  # α_0 = 0.5, decreasing linearly to 0 [D]

@@ -1,4 +1,4 @@
-"""Incremental Force-based Iterative Graph Estimation, IFIGE (paper §3.2.1; decisions in ALGORITHMS.md §2).
+"""Incremental Force-based Iterative Graph Estimation, IFIGE (paper §3.2.1; decisions in docs/graph.md).
 
 Two layers:
 
@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 from imrl_jax import ops
 from imrl_jax.graph.transition_graph import TransitionGraph
 
-KMEANS_ITERATIONS = 10  # ALGORITHMS.md §2 step 4: at most 10 iterations of the 2-means split [D]
+KMEANS_ITERATIONS = 10  # at most 10 iterations of the 2-means split [D] (docs/graph.md)
 BLOCK = 512  # transitions per jitted call; a chunk is cut into blocks so that one compiled length serves all
 GROW_MARGIN = 32  # free node slots wanted before a block; fewer and the bucket doubles
 MIN_BUCKET = 256  # smallest node capacity compiled: each bucket compiles ~4 s, and with the local searches a
@@ -344,7 +344,7 @@ def _kmeans2(points, mask, c1, c2):
 def _settle_and_split(st: IFIGEState, v, zeta, near: int) -> IFIGEState:
     """Settle v (just moved); then, if the farthest pair of S_v is farther apart than ζ, split v: the second
     2-means centre becomes a new node w (settle w), then v moves to the first (settle v), so that every exemplar,
-    S_v's included, ends at its nearest node (ALGORITHMS.md §2). A full graph cannot split: it sets `overflow`
+    S_v's included, ends at its nearest node (docs/graph.md). A full graph cannot split: it sets `overflow`
     instead (the host object then retries with more capacity).
 
     The (up to) three settles are rounds of one loop, so the settle code is compiled once, not three times

@@ -1,4 +1,4 @@
-"""Online graph-based agglomerative hierarchical clustering, OGAHC (paper §3.2.2; spec ALGORITHMS.md §3).
+"""Online graph-based agglomerative hierarchical clustering, OGAHC (paper §3.2.2; docs/ogahc.md).
 
 Host-side numpy/scipy. `ogahc(graph, linkage, ...)` partitions the nodes of a `TransitionGraph` bottom-up: start
 from singletons and repeatedly merge the admissible pair (joined by an edge, no cannot-link constraint violated) with
@@ -11,7 +11,7 @@ of its nearest previous node (no label if that node is farther than ζ); labels 
 labelled nodes carry. `skills(partition, graph)` gives one skill prototype per ordered pair of established clusters
 joined by an edge, in the same identities, so an option keeps its identity while its clusters persist.
 
-Linkage readings for "random_walk" (the normalisation is not in the paper, ALGORITHMS.md §3; evidence in
+Linkage readings for "random_walk" (the normalisation is not in the paper; decisions and evidence in
 docs/ogahc.md): l(A, B) = −½ [c(A→B) + c(B→A)], with the crossing probability c(A→B) read as
 - "wilson" (default): Wilson upper confidence bound (z = 3) on k_AB / n_A, n_A = exemplar transitions leaving the
   nodes of A, k_AB those ending in B. Optimistic where counts are few ("dense local connectivity in the face of
@@ -42,8 +42,8 @@ READINGS = ("wilson", "count", "node_mean")
 PAPER_PSI = {"random_walk": -0.075, "mean_shortest_path": 3.0}
 DEFAULT_PSI = dict(PAPER_PSI)
 DEFAULT_ZETA = 0.3  # §4.1.2: IFIGE split distance ζ = 0.3, reused as the relaxation threshold [D]
-DEFAULT_MIN_CLUSTER_SIZE = 40  # [D] ALGORITHMS.md §3 says 20; 40 was more robust (docs/ogahc.md study)
-DEFAULT_Z = 3.0  # [D] ALGORITHMS.md §3 (a): Wilson bound with z = 3
+DEFAULT_MIN_CLUSTER_SIZE = 40  # [D] the spec says 20; 40 was more robust (docs/ogahc.md study)
+DEFAULT_Z = 3.0  # [D] docs/ogahc.md: Wilson bound with z = 3
 # [D] skill rule (docs/ogahc.md): accumulated pooled exemplar transitions between two established clusters must be
 # >= DEFAULT_MIN_SKILL_COUNT and >= DEFAULT_SKILL_RATIO x the strongest connection of either cluster. The paper's
 # "connected" is min_count=1, ratio=0; it makes diagonal skills in the multi-valley from IFIGE's v -> NN_{V∖{v}}(s')

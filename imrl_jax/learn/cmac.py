@@ -1,4 +1,4 @@
-"""CMAC (tile coding) action values over the [0, 1]-scaled state (spec ALGORITHMS.md §5, paper §4.1.2).
+"""CMAC (tile coding) action values over the [0, 1]-scaled state (docs/learn.md, paper §4.1.2).
 
 One coding per action; `n_tilings` tilings, each shifted by its own uniform random offset per dimension in
 [0, 1/n_d); Q(s, a) is the sum of the `n_tilings` active weights. A batch of `n_codings` independent codings (one
@@ -10,7 +10,7 @@ Layout (dense tables, no hashing):
                     (n_codings, n_tilings, tiles_per_tiling, n_actions) float32             (action_last=True)
 The default is the layout of the development snapshots. `action_last` keeps a tile's values of all actions side by
 side, so reading Q(s, ·) gathers n_tilings rows instead of n_tilings × n_actions scalars: the task-phase agents use
-it, where the lookups are most of a step (docs/tasks.md, session 10: 8.4 → 3.8 µs for a lookup and an update of
+it, where the lookups are most of a step (docs/tasks.md, 2026-12-15: 8.4 → 3.8 µs for a lookup and an update of
 10 lanes). Every function here takes either layout; `to_action_last` converts.
 With an offset in [0, 1/n) the shifted coordinate (s + o)·n lies in [0, n + 1), so each dimension needs n + 1
 tiles: (7, 7, 5, 5) gives 8·8·6·6 = 2 304 tiles per tiling, 2 304 × 10 × 4 actions × 4 B = 360 KiB per coding.
@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -106,7 +107,9 @@ def tile_indices(params: CMACParams, state: jax.Array, coding: jax.Array | int =
     """Flat index of the active tile in each tiling of `coding`: (n_tilings,) int32, or (K, n_tilings) for a
     vector of K codings. `state` is (d,) in [0, 1]."""
     res = jnp.asarray(params.resolutions, jnp.float32)
-    s = jnp.clip(jnp.asarray(state, jnp.float32), 0.0, 1.0)
+    s = jnp.asarray(state, jnp.float32)
+    chex.assert_shape(s, (params.dim,))  # a batch of states would broadcast against the tilings: vmap instead
+    s = jnp.clip(s, 0.0, 1.0)
     offsets = params.offsets[coding]  # (n_tilings, d)
     per_dim = jnp.floor((s[None, :] + offsets) * res[None, :]).astype(jnp.int32)
     # (s + o)·n < n + 1 in exact arithmetic; the clip guards float rounding and NaN.
@@ -167,7 +170,7 @@ def _delta(params: CMACParams, lr, target, q) -> jax.Array:
 def _flat_rows(params: CMACParams, coding, idx: jax.Array) -> jax.Array:
     """(n_tilings,) uint32: the active tiles' rows of an action-last table seen as (codings·tilings·tiles,
     n_actions), for a coding in range. One index instead of three, and unsigned, so the gather has no wrap of
-    negative indices to compute (XLA still clamps it into the table), the same weights read and updated (session 19:
+    negative indices to compute (XLA still clamps it into the table), the same weights read and updated (2026-12-21:
     a lookup of 20 lanes 3.9 → 3.5 µs, the whole task-phase step −4 %)."""
     t = jnp.arange(params.n_tilings, dtype=jnp.int32)
     return ((jnp.asarray(coding, jnp.int32) * params.n_tilings + t) * params.tiles_per_tiling + idx).astype(jnp.uint32)
@@ -209,6 +212,7 @@ def update_all(
 ) -> jax.Array:
     """`update` of every coding c toward targets[c] with learning rate lrs[c] (both (n_codings,)), all for the
     same state and action. A coding with lr 0 is left exactly as it was."""
+    chex.assert_shape([targets, lrs], (params.n_codings,))
     codings = jnp.arange(params.n_codings)[:, None]
     tilings = jnp.arange(params.n_tilings)[None, :]
     idx = tile_indices(params, state, codings[:, 0])  # (n_codings, n_tilings)

@@ -1,4 +1,4 @@
-"""(μ+λ) evolution strategy for the octopus option policies (paper §4.2.2; spec ALGORITHMS.md §6, as MMLF does it).
+"""(μ+λ) evolution strategy for the octopus option policies (paper §4.2.2; docs/octopus.md, as MMLF does it).
 
 One generation:
   * `ask`: λ children, each a Gaussian mutation x = parent + σ·N(0, I) of a parent drawn uniformly (no
@@ -34,7 +34,7 @@ from flax import struct
 
 @struct.dataclass
 class ESParams:
-    sigma_init: float = 1.0  # ALGORITHMS.md §6 [D]: initial standard deviation
+    sigma_init: float = 1.0  # [D] (docs/octopus.md): initial standard deviation
     sigma_up: float = 1.5  # MMLF's 1/5 rule: factor when more than 1/5 of the children were selected
     sigma_down: float = 0.666  # ... and when fewer
     success_rate: float = 0.2  # the 1/5 of the rule

@@ -1,5 +1,5 @@
 """Options on the device: the SkillTable, initiation, termination, outcome and pseudo-reward
-(spec DESIGN.md "SkillTable", ALGORITHMS.md §5, paper §3.1 and §4.1.2).
+(docs/learn.md, paper §3.1 and §4.1.2).
 
 A skill o goes from cluster src[o] to cluster dst[o] of the skill-discovery snapshot. With c(s) the cluster of the
 snapshot node nearest to s (in the [0, 1]-scaled state space):
@@ -41,7 +41,7 @@ class OptionConfig:
     init_value: float = -100.0  # paper §4.1.2: option value functions initialised to −100
     resolutions: tuple[int, ...] = (7, 7, 5, 5)  # paper §4.1.2: 7²·5² tiles, higher resolution for x and y
     n_tilings: int = 10  # paper §4.1.2: 10 independent tilings
-    # [D] False = the paper's rule (§4.1.2, ALGORITHMS.md §5): a skill learns only from the steps it executes.
+    # [D] False = the paper's rule (§4.1.2, docs/learn.md): a skill learns only from the steps it executes.
     # True = intra-option Q-learning (Sutton, Precup & Singh 1999): every skill whose initiation set holds s learns
     # from each transition (s, a, s'), whoever chose a (docs/tasks.md gives the evidence).
     intra_option: bool = struct.field(pytree_node=False, default=False)
@@ -206,7 +206,7 @@ def nearest_cluster_frozen(fn: FrozenNodes, s: jax.Array) -> jax.Array:
     """`nearest_cluster` on a table laid out by `frozen_nodes`: the same answer (ties and NaN included). The second
     reduction yields the cluster itself, with no gather by the nearest node's index; on XLA's CPU backend that made
     the task phase's whole 10-lane step ~1.45× faster, though the two forms cost the same when timed alone
-    (docs/tasks.md, session 13)."""
+    (docs/tasks.md, 2026-12-17)."""
     return nearest_node_frozen(fn, s)[0]
 
 
@@ -228,7 +228,7 @@ def nearest_near(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> tuple[jax.Arr
     d, kk = fn.nodes_fm.shape[0], fn.n_near
     d2 = ops.sq_dist(row[: d * kk].reshape(d, kk), s)
     keys = row[d * kk : d * kk + kk]
-    m = ops.min_last(d2)  # jnp.min's answer, in one vectorised loop (session 19)
+    m = ops.min_last(d2)  # jnp.min's answer, in one vectorised loop (docs/tasks.md, 2026-12-21)
     return _decode(fn, ops.min_last(jnp.where(d2 == m, keys, jnp.inf)))
 
 

@@ -1,10 +1,11 @@
-"""One-step and SMDP Q-learning targets and masked ε-greedy choice (spec ALGORITHMS.md §5, paper §4.1.2).
+"""One-step and SMDP Q-learning targets and masked ε-greedy choice (docs/learn.md, paper §4.1.2).
 
 All functions are pure and jittable; masks are boolean arrays over the choices (actions or options).
 """
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -107,8 +108,11 @@ def epsilon_greedy_u(u: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None
     The hot loops draw all of a step's variates in one `jax.random.uniform` call: on CPU each call is a rolled
     threefry loop of its own, and a dozen of them per step cost about a third of the step (measured).
     """
+    chex.assert_rank(q, 1)
+    chex.assert_shape(u, (q.shape[0] + 1,))  # a short u (2,) would broadcast its one tie-breaker over all choices
     if mask is None:
         mask = jnp.ones(q.shape, bool)
+    chex.assert_shape(mask, q.shape)
     explore = u[0] < epsilon
     rand = _uniform_among_u(u[1:], mask)
     return jnp.where(explore, rand, greedy_u(u[1:], q, mask))
@@ -126,7 +130,7 @@ def among_u(u: jax.Array, mask: jax.Array) -> jax.Array:
 def epsilon_greedy_u2(u: jax.Array, q: jax.Array, epsilon, mask: jax.Array | None = None) -> jax.Array:
     """`epsilon_greedy` from two variates u (2,): u[0] < ε explores, u[1] draws the random choice or breaks the
     greedy ties (`among_u`). Unlike `epsilon_greedy_u` the draws do not depend on how many choices follow the last
-    available one, so a task agent's numbers do not depend on its option capacity (docs/tasks.md, session 14)."""
+    available one, so a task agent's numbers do not depend on its option capacity (docs/tasks.md, 2026-12-17)."""
     if mask is None:
         mask = jnp.ones(q.shape, bool)
     best = jnp.max(jnp.where(mask, q, -jnp.inf))

@@ -1,4 +1,4 @@
-"""Novelty motivation: per-option memories S_o of visited states (paper §3.3, spec ALGORITHMS.md §4).
+"""Novelty motivation: per-option memories S_o of visited states (paper §3.3, docs/motivation.md).
 
     r_i = −Σ_{j ∈ NN^k_{S_o}(s')} exp(−‖s' − s_j‖² / b²)            (k = 10, b = 0.1 multi-valley / 1 octopus)
 
@@ -6,7 +6,7 @@ computed before s' is stored. With fewer than k stored states the sum runs over 
 gives r_i = 0 (maximal novelty).
 
 Storage (n_options, dim, capacity), filled from index 0 up to `count`; a slot is valid iff its index < count.
-When a memory is full (MMLF's rule, ALGORITHMS.md §4): draw 25 stored states at random (with replacement), compare
+When a memory is full (MMLF's rule, docs/motivation.md): draw 25 stored states at random (with replacement), compare
 the new state's nearest-neighbour distance with theirs, and overwrite the candidate with the smallest one (the
 most redundant), or drop the new state if its own distance is the smallest (ties drop the new state).
 

@@ -1,4 +1,4 @@
-"""Prediction-error motivation: per-option k-NN models of the option's effect (paper §3.3, ALGORITHMS.md §4).
+"""Prediction-error motivation: per-option k-NN models of the option's effect (paper §3.3, docs/motivation.md).
 
     P̂_o(s) = s + (1/k) Σ_{j ∈ NN^k_{T_o}(s)} (s'_j − s_j)          r_i = −1 + tanh(σ ‖s' − P̂_o(s)‖²)
 

@@ -2,14 +2,15 @@
 skill's source valley, run the skill (ε-greedy on its learned values, no learning) until it leaves its source
 cluster or a step cap, and report how long that took and whether it reached the target cluster.
 
-    python experiments/skill_check.py results/development/<run>/snapshot_150000.npz [--seeds 0 1 2] [--trials 20]
+    python experiments/studies/skill_check.py results/development/<run>/snapshot_150000.npz [--seeds 0 1 2] \
+        [--trials 20]
 
 With `--practice N` each skill instead runs N times in a row from rest *while learning* by the developmental rule
 (one-step Q-learning on the pseudo-reward, lr 1; `--option-gamma` sets its discount, default the paper's 0.99), and
 the success share and median steps are printed per sixth of the executions: does practice from rest make the skill
 better or worse?
 
-    python experiments/skill_check.py <snapshot> --seeds 0 1 2 --practice 30 [--option-gamma 0.999]
+    python experiments/studies/skill_check.py <snapshot> --seeds 0 1 2 --practice 30 [--option-gamma 0.999]
 
 With `--oracle N` it instead runs N episodes of every task under a hand-made task policy over the frozen skills:
 at each choice it takes a skill toward the target valley (for a diagonal task, one toward a valley next to it),
@@ -17,7 +18,7 @@ and in the target valley a random one of the skills available there; no learning
 start floor and end as the tasks do (target floor, speed <= 0.03) or after 10^4 steps. A reference for what a
 simple task policy over these skills achieves, not a bound: a learned task policy can do better (docs/tasks.md).
 
-    python experiments/skill_check.py <snapshot> --seeds 0 1 2 --oracle 20
+    python experiments/studies/skill_check.py <snapshot> --seeds 0 1 2 --oracle 20
 
 A diagnostic for the task phase (docs/tasks.md): a skill that does not leave its valley from rest cannot help a task
 that starts there.
@@ -27,15 +28,19 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
-from imrl_jax.agents import tasks as T
+from imrl_jax import files
+from imrl_jax.agents import skills as S
+from imrl_jax.agents.baselines import navigation_episode
 from imrl_jax.agents.development import DevelopmentConfig
-from imrl_jax.analysis import results as results_io
+from imrl_jax.agents.skill_agent import TaskConfig
 from imrl_jax.envs.multivalley import MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, options, qlearning
@@ -84,6 +89,7 @@ def practise(env, params, table, option_cmac, w, option, positions, keys, max_st
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("snapshot")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="development seed indices in the snapshot")
@@ -98,18 +104,18 @@ def main(argv=None):
         ap.error("--trials and --max-steps must be positive, --practice and --oracle >= 0")
     if args.oracle and args.practice:
         ap.error("--oracle and --practice are separate modes")
-    cfg = T.TaskConfig()
-    dev_config = Path(args.snapshot).parent / results_io.CONFIG_FILE
+    cfg = TaskConfig()
+    dev_config = Path(args.snapshot).parent / files.CONFIG_FILE
     if dev_config.exists():  # the skills' CMAC layout as the development run had it (e.g. other resolutions)
-        dev = DevelopmentConfig.from_dict(results_io.read_json(dev_config)["config"])
+        dev = DevelopmentConfig.from_dict(files.read_json(dev_config)["config"])
         cfg = dataclasses.replace(cfg, options=dataclasses.replace(cfg.options, resolutions=dev.options.resolutions,
                                                                    n_tilings=dev.options.n_tilings))
     try:  # the skills' discount, validated by the rule the agents use
         gamma = options.discount(cfg.options.replace(gamma=args.option_gamma), cfg.qlearning.gamma)
     except ValueError as e:
         ap.error(f"--option-gamma: {e}")
-    snap = T.read_snapshot(args.snapshot)
-    env = MultiValley(cfg.n_valleys)
+    snap = S.read_snapshot(args.snapshot)
+    env = MultiValley(cfg.protocol.n_valleys)
     params = env.default_params
     rng = np.random.default_rng(0)
 
@@ -124,20 +130,20 @@ def main(argv=None):
         env, params, table, *one_cmac(off, w, o), o, pos, keys, args.max_steps, args.epsilon, gamma, cfg.options,
         cfg.qlearning.lr))
     oracle = jax.jit(jax.vmap(
-        lambda table, full, w, voc, task, key: T.navigation_episode(env, params, table, full, w, voc, task, key,
-                                                                    args.epsilon),
+        lambda table, full, w, voc, task, key: navigation_episode(env, params, table, full, w, voc, task, key,
+                                                                  args.epsilon),
         in_axes=(None, None, None, None, 0, 0)))
     oracle_tally = []
     n = args.practice or args.trials
     blocks = [(b, min(b + max(n // 6, 1), n)) for b in range(0, n, max(n // 6, 1))]
     practised = []  # per skill: success per block
     tally = []  # per skill: (between two valleys, success rate, share not out of the source valley)
-    for seed in args.seeds:
-        sk = T.stack_skills([T.skills_from_snapshot(snap, seed, cfg)])
+    for seed in tqdm(args.seeds, desc="seeds", unit="seed"):
+        sk = S.stack_skills([S.skills_from_snapshot(snap, seed, cfg)])
         table = jax.tree.map(lambda x: x[0], sk.table)
-        voc = T.cluster_valleys(env, table)
+        voc = S.cluster_valleys(env, table)
         valley_of = {c: int(v) for c, v in enumerate(voc) if v >= 0}
-        print(f"development seed {seed}: cluster -> valley {valley_of}")
+        tqdm.write(f"development seed {seed}: cluster -> valley {valley_of}")
         if args.oracle:
             full = cmac.CMACParams(jnp.asarray(sk.option_offsets[0]), cfg.options.resolutions, cfg.options.n_tilings)
             tasks = jnp.repeat(jnp.arange(env.n_tasks), args.oracle)
@@ -145,9 +151,9 @@ def main(argv=None):
             t, ok, arr = (np.asarray(x).reshape(env.n_tasks, args.oracle)
                           for x in oracle(table, full, sk.option_w[0], jnp.asarray(voc), tasks, keys))
             oracle_tally.append((t, ok, arr))
-            print("  oracle, per task: mean steps (solved share; mean steps to enter the target valley) " + " ".join(
-                f"{int(env.tasks[i, 0])}->{int(env.tasks[i, 1])}:{t[i].mean():.0f}({ok[i].mean():.2f};"
-                f"{arr[i].mean():.0f})" for i in range(env.n_tasks)), flush=True)
+            tqdm.write("  oracle, per task: mean steps (solved share; mean steps to enter the target valley) "
+                       + " ".join(f"{int(env.tasks[i, 0])}->{int(env.tasks[i, 1])}:{t[i].mean():.0f}"
+                                  f"({ok[i].mean():.2f};{arr[i].mean():.0f})" for i in range(env.n_tasks)))
             continue
         for o in np.flatnonzero(np.asarray(table.option_valid)):
             if o == options.EXPLORATION:
@@ -160,16 +166,17 @@ def main(argv=None):
                 t, out = (np.asarray(x) for x in train(table, sk.option_offsets[0], sk.option_w[0], int(o), pos,
                                                        keys))
                 succ = [np.mean(out[a:b] == options.SUCCESS) for a, b in blocks]
-                print(f"  skill {o:2d} valley {valley_of[src]} -> {valley_of[dst]}, practised: success / median "
-                      "steps per block " + "  ".join(f"{x:.2f}/{np.median(t[a:b]):.0f}"
-                                                      for x, (a, b) in zip(succ, blocks, strict=True)), flush=True)
+                tqdm.write(f"  skill {o:2d} valley {valley_of[src]} -> {valley_of[dst]}, practised: success / "
+                           "median steps per block " + "  ".join(f"{x:.2f}/{np.median(t[a:b]):.0f}"
+                                                                 for x, (a, b) in zip(succ, blocks, strict=True)))
                 if valley_of[src] != valley_of[dst]:
                     practised.append(succ)
                 continue
             t, out = (np.asarray(x) for x in batch(table, sk.option_offsets[0], sk.option_w[0], int(o), pos, keys))
-            print(f"  skill {o:2d} valley {valley_of[src]} -> {valley_of[dst]}: median {np.median(t):5.0f} steps, "
-                  f"success {np.mean(out == options.SUCCESS):.2f}, failure {np.mean(out == options.FAILURE):.2f}, "
-                  f"not out after {args.max_steps}: {np.mean(t >= args.max_steps):.2f}", flush=True)
+            tqdm.write(f"  skill {o:2d} valley {valley_of[src]} -> {valley_of[dst]}: median {np.median(t):5.0f} "
+                       f"steps, success {np.mean(out == options.SUCCESS):.2f}, failure "
+                       f"{np.mean(out == options.FAILURE):.2f}, not out after {args.max_steps}: "
+                       f"{np.mean(t >= args.max_steps):.2f}")
             tally.append((valley_of[src] != valley_of[dst], np.mean(out == options.SUCCESS),
                           np.mean(t >= args.max_steps)))
     if oracle_tally:

@@ -1,6 +1,6 @@
 """Speed and memory of the learning core (issue LEARN): prints its figures.
 
-    .venv/bin/python experiments/bench_learn.py [--quick] [--seeds 16] [--steps 2000] [--cpu-devices 1]
+    .venv/bin/python experiments/bench/bench_learn.py [--quick] [--seeds 16] [--steps 2000] [--cpu-devices 1]
         [--single-thread] [--processes 1]
 
 Per-step cost, inside `lax.scan` under `jit(vmap)` over seeds, of
@@ -20,6 +20,7 @@ over the copies (they run the same sequence at the same time, so each copy's tim
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import time
 
@@ -245,6 +246,7 @@ def memory_report():
 
 
 def main():
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     n_seeds = ARGS.seeds
     steps = 200 if ARGS.quick else ARGS.steps
     if ARGS.quick:

@@ -1,12 +1,12 @@
-"""Evidence study for the OGAHC random-walk linkage reading (ALGORITHMS.md §3, docs/ogahc.md).
+"""Evidence study for the OGAHC random-walk linkage reading (docs/ogahc.md).
 
 Uniform random exploration of the 2×2 multi-valley domain from rest at the centre of valley 0, IFIGE on the scaled
 states (α = 0.25, ζ = 0.3, n_v = 25), OGAHC every 5 000 steps with constraints carried from call to call (the
 paper's procedure, §4.1.2) for every reading × ψ, and also one call on the final graph without history. For each
 seed and exploration length it reports the clusters, their valley purity and the skills.
 
-    .venv/bin/python experiments/ogahc_study.py                 # 5 seeds × 150 000 steps, writes the table
-    .venv/bin/python experiments/ogahc_study.py --quick         # 2 seeds × 30 000 steps (smoke run)
+    .venv/bin/python experiments/studies/ogahc_study.py          # 5 seeds × 150 000 steps, writes the table
+    .venv/bin/python experiments/studies/ogahc_study.py --quick  # 2 seeds × 30 000 steps (smoke run)
 
 Graph snapshots are cached under --cache (one npz per seed and step), so readings can be added cheaply.
 """
@@ -14,11 +14,12 @@ Graph snapshots are cached under --cache (one npz per seed and step), so reading
 from __future__ import annotations
 
 import argparse
+import logging
 import os
-import time
 from collections import Counter
 
 import numpy as np
+from tqdm import tqdm
 
 from imrl_jax.envs.multivalley import MultiValley
 from imrl_jax.envs.random_walk import random_walk
@@ -29,7 +30,8 @@ from imrl_jax.graph.transition_graph import TransitionGraph
 
 PERIOD = 5_000  # §4.1.2: skill discovery every 5 000 steps
 
-# (name, reading, z, psi, min_cluster_size): the readings of ALGORITHMS.md §3 and the establishment size
+# (name, reading, z, psi, min_cluster_size): the readings of the random-walk linkage (docs/ogahc.md) and the
+# establishment size
 CONFIGS = (
     [("node-mean", "node_mean", 0.0, psi, 20) for psi in (-0.1, -0.075, -0.05)]
     + [("count z=0", "count", 0.0, psi, 20) for psi in (-0.1, -0.075, -0.05)]
@@ -123,6 +125,7 @@ def assess(partition, graph) -> dict:
 
 
 def main():
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--steps", type=int, default=150_000)
@@ -140,17 +143,15 @@ def main():
 
     seeds = list(range(args.seeds))
     snaps = {}
-    for seed in seeds:
-        t0 = time.time()
+    for seed in tqdm(seeds, desc="graphs", unit="seed"):
         snaps[seed] = collect(seed, args.steps, args.cache)
-        print(f"seed {seed}: graphs collected in {time.time() - t0:.0f} s", flush=True)
 
     picked = [c for c in CONFIGS if not args.only or args.only in f"{c[0]} {c[3]} {c[4]}"]
     if not picked:
         raise SystemExit(f"--only {args.only!r} matches no setting; settings read like "
                          f"{CONFIGS[0][0]!r} {CONFIGS[0][3]} {CONFIGS[0][4]}")
     rows = []
-    for name, reading, z, psi, mcs in picked:
+    for name, reading, z, psi, mcs in tqdm(picked, desc="settings", unit="setting"):
         for mode in ("incremental", "one call"):
             per_len = {t: [] for t in lengths}
             first_ok = []  # per seed: first step from which every later call is right (incremental)
@@ -181,9 +182,7 @@ def main():
             summary = "; ".join(
                 f"{t // 1000}k: ok {sum(r['ok_default'] for r in rs)}/{len(rs)}" for t, rs in per_len.items()
             )
-            print(
-                f"{name:11s} psi={psi:+.3f} m={mcs} {mode:11s} {summary} stable-from {first_ok}", flush=True
-            )
+            tqdm.write(f"{name:11s} psi={psi:+.3f} m={mcs} {mode:11s} {summary} stable-from {first_ok}")
 
     with open(args.out, "w") as f:
         f.write(

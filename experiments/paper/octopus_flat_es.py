@@ -3,19 +3,21 @@ by the paper's (16+40)-ES, on the reaching task for a target (A, B or C). The pa
 "a monolithic agent which learns a flat global policy with the same parametrization as the skill policies"
 (§4.2.3). The skill agent itself (octopus developmental period) is not built yet.
 
-    .venv/bin/python experiments/octopus_flat_es.py [--targets A B C] [--generations 40] [--max-steps 200]
+    .venv/bin/python experiments/paper/octopus_flat_es.py [--targets A B C] [--generations 40] [--max-steps 200]
         [--seeds 0 1 2] [--out results/octopus_flat_es] [--quick]
 
 Each child is evaluated on one episode: the arm starts from the same rest state and the dynamics are deterministic,
 so repeated evaluations would give the same return (the paper evaluates each skill 10 times because skills start
 from varying states). Return = −0.01 per step, +100 on reaching the target (episode ends), at most --max-steps
 steps (the paper: 1 000). Writes learning curves (best parent's return and mean child return against episodes) as
-PNG and JSON, one line per generation while running.
+PNG and JSON to --out (default results/octopus_flat_es; with --quick, results/octopus_flat_es_quick), with a
+progress bar per target while running (best return per seed, shortest child episode and step size sigma).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import time
 from pathlib import Path
@@ -26,13 +28,15 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib  # noqa: E402
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from imrl_jax.analysis.results import mean_sem, write_json  # noqa: E402
+from imrl_jax.analysis.results import mean_sem  # noqa: E402
 from imrl_jax.envs.octopus import TARGETS, OctopusArm  # noqa: E402
 from imrl_jax.envs.scaling import scale  # noqa: E402
+from imrl_jax.files import write_json  # noqa: E402
 from imrl_jax.learn import es, linear  # noqa: E402
 
 
@@ -72,16 +76,16 @@ def run_target(env, name, args, esp, n_params, ax) -> dict:
     states = jax.vmap(lambda k: es.init(k, jnp.zeros(n_params), esp))(keys)
     best, mean_child, lengths = [], [], []
     t0 = time.perf_counter()
-    for g in range(args.generations):
+    bar = tqdm(range(args.generations), desc=f"target {name}", unit="generation")
+    for g in bar:
         x, states = ask(fold(keys, g), states)
         ret, n = evaluate(x)
         states = tell(x, ret, states)
         best.append(np.asarray(states.fitness[:, 0]))
         mean_child.append(np.asarray(ret.mean(axis=1)))
         lengths.append(np.asarray(n.min(axis=1)))
-        print(f"[{name}] generation {g + 1:3d}: best return per seed {np.round(best[-1], 2)}, shortest child "
-              f"episode {lengths[-1]} steps, sigma {np.round(np.asarray(states.sigma), 3)} "
-              f"({time.perf_counter() - t0:.1f} s)", flush=True)
+        bar.set_postfix_str(f"best {np.round(best[-1], 2)}, shortest {lengths[-1]}, "
+                            f"sigma {np.round(np.asarray(states.sigma), 3)}")
     best, mean_child = np.stack(best, 1), np.stack(mean_child, 1)  # (seeds, generations)
     episodes = (np.arange(args.generations) + 1) * esp.lam
     for y, lab in ((best, "best parent"), (mean_child, "mean child")):
@@ -104,12 +108,14 @@ def run_target(env, name, args, esp, n_params, ax) -> dict:
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--targets", nargs="+", default=["A", "B", "C"], choices=sorted(TARGETS))
     ap.add_argument("--generations", type=int, default=40)
     ap.add_argument("--max-steps", type=int, default=200)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--out", default="results/octopus_flat_es")
+    ap.add_argument("--out", default=None,
+                    help="results folder (default results/octopus_flat_es; with --quick, ..._quick)")
     ap.add_argument("--ties-to-parents", action="store_true", help="ES selection ties to the parents (es.ESParams)")
     ap.add_argument("--quick", action="store_true", help="smoke run: target A, 3 generations, 30 steps, 1 seed")
     args = ap.parse_args(argv)
@@ -117,7 +123,9 @@ def main(argv=None):
         args.targets, args.generations, args.max_steps, args.seeds = ["A"], 3, 30, [0]
     if args.generations < 1 or args.max_steps < 1 or not args.seeds:
         ap.error("--generations and --max-steps must be positive and --seeds non-empty")
-    out = Path(args.out + ("_quick" if args.quick else ""))
+    if args.out is None:
+        args.out = "results/octopus_flat_es_quick" if args.quick else "results/octopus_flat_es"
+    out = Path(args.out)
     env = OctopusArm()
     esp = es.ESParams(ties_to_children=not args.ties_to_parents)
     n_params = linear.n_policy_params(env.obs_dim, env.action_dim)

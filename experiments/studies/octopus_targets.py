@@ -1,4 +1,4 @@
-"""Choose the octopus targets A, B, C (OCTOPUS.md §5) and measure the observation bounds, with our simulator.
+"""Choose the octopus targets A, B, C (docs/octopus.md) and measure the observation bounds, with our simulator.
 
 Procedure:
 1. Roll out every constant 3-D action of a G × G × G grid over [−1, 1]³ for 100 steps, and R random sequences of
@@ -13,13 +13,14 @@ Procedure:
    (G = 9 and 7 per axis).
 4. Bounds: per observation dimension, min and max over all rollouts widened by 5 % of the range.
 
-Usage: .venv/bin/python experiments/octopus_targets.py [--quick] [--out results/octopus_targets.json]
+Usage: .venv/bin/python experiments/studies/octopus_targets.py [--quick] [--out results/octopus_targets.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import time
 from pathlib import Path
@@ -94,6 +95,7 @@ def distance_to_rest_strip(points, n):
 
 
 def main():
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small grids (smoke run)")
     ap.add_argument("--out", default="results/octopus_targets.json")

@@ -2,16 +2,17 @@
 
 Writes results/fig8/octopus_targets.png (the arm at rest and bent by a held action, with A, B, C),
 results/fig8/octopus_bend.png (snapshots of a held bending action: the "∪ attempt" of paper §4.2.3), and
-results/fig8/octopus_to_C.gif (the sequence found by experiments/octopus_targets.py that reaches C, if its JSON
+results/fig8/octopus_to_C.gif (the sequence found by experiments/studies/octopus_targets.py that reaches C, if its JSON
 exists; otherwise a held action).
 
-Usage: .venv/bin/python experiments/fig8_octopus.py [--quick] [--out results/fig8]
+Usage: .venv/bin/python experiments/paper/fig8_octopus.py [--quick] [--out results/fig8]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 from pathlib import Path
 
@@ -42,6 +43,7 @@ def trajectory(env, params, actions):
 
 
 def main():
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="short trajectories (smoke run)")
     ap.add_argument("--out", default="results/fig8")

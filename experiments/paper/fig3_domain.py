@@ -2,12 +2,13 @@
 
 Left: the surface in 3D. Right: the top view with the valley indices i + n·j, their borders (dotted) and
 floors (centre ± 2π/15, dashed; paper footnote 2).
-Run: `python experiments/fig3_domain.py [--n-valleys 2] [--out PATH]`.
+Run: `python experiments/paper/fig3_domain.py [--n-valleys 2] [--out PATH]`.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 from pathlib import Path
 
@@ -47,6 +48,7 @@ def draw_domain(env: MultiValley, path: Path) -> Path:
 
 
 def main(argv=None) -> Path:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-valleys", type=int, default=2, help="valleys per axis (the paper: 2)")
     ap.add_argument("--out", type=Path, default=Path("results/fig3_domain/fig3_domain.png"))

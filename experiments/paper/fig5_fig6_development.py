@@ -1,7 +1,7 @@
 """Figures 5 and 6 of the paper: the developmental period on the multi-valley, novelty vs prediction error.
 
-    python experiments/fig5_fig6_development.py                 # 10 seeds x 150 000 steps, both motivations
-    python experiments/fig5_fig6_development.py --seeds 4 --steps 60000
+    python experiments/paper/fig5_fig6_development.py           # 10 seeds x 150 000 steps, both motivations
+    python experiments/paper/fig5_fig6_development.py --seeds 4 --steps 60000
 
 Runs (or loads finished runs from results/development/) and writes results/fig5_fig6/{fig5_success.png,
 fig6_explore.png, summary.json}, printing the paper's numbers beside the measured ones.
@@ -11,19 +11,24 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from imrl_jax.agents.development import DevelopmentConfig, processes_for, run_or_load
+from imrl_jax import files
+from imrl_jax.agents.development import DevelopmentConfig
 from imrl_jax.analysis import figures
-from imrl_jax.analysis.results import write_json
 from imrl_jax.config import with_overrides
+from imrl_jax.runtime.cores import processes_for
+from imrl_jax.runtime.development import run_or_load
 
 MOTIVATIONS = ("novelty", "prediction_error")
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10, as in the paper)")
     ap.add_argument("--steps", type=int, default=150_000, help="developmental steps (default 150 000)")
@@ -43,7 +48,7 @@ def main(argv=None):
     except (TypeError, ValueError) as e:
         ap.error(str(e))
     results = {}
-    for m in args.motivations:
+    for m in tqdm(args.motivations, desc="development", unit="motivation"):
         cfg = dataclasses.replace(base, motivation=m)
         results[m] = run_or_load(cfg, range(args.seeds), root=args.runs,
                                   processes=args.processes or processes_for(args.seeds))
@@ -69,7 +74,7 @@ def main(argv=None):
         pick = [i for i in range(len(x)) if x[i] in (5_000, 20_000, 50_000, 100_000, 150_000)]
         summary[m]["explore_share"] = {int(x[i]): float(m_share[i]) for i in pick}
         print(f"  {m:17s} " + "  ".join(f"{int(x[i]) // 1000}k: {m_share[i]:.2f}" for i in pick))
-    write_json(out / "summary.json", summary)
+    files.write_json(out / "summary.json", summary)
     print(f"\nwrote {out / 'fig5_success.png'}, {out / 'fig6_explore.png'}, {out / 'summary.json'}")
 
 

@@ -4,12 +4,13 @@ Synthetic graphs shaped like IFIGE's: nodes uniform in [0, 1]^4, each node holds
 edges go to one of its 8 nearest nodes (so every row sums to 25 and the graph is locally dense). Timed: one call
 without history and one call with the previous partition (constraints), for both linkages.
 
-    .venv/bin/python experiments/bench_ogahc.py [--quick] [--repeats 3]
+    .venv/bin/python experiments/bench/bench_ogahc.py [--quick] [--repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 
 import numpy as np
@@ -42,6 +43,7 @@ def best_of(fn, repeats: int) -> float:
 
 
 def main():
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--repeats", type=int, default=3)

@@ -7,47 +7,55 @@ stop in the floor). Nothing in a skill's pseudo-reward asks it to damp the motio
 crossing the side ridge fails it; so how much cross-axis energy a lane's skills leave is a matter of what they
 happened to learn.
 
-This script runs the task phase of a development snapshot for --episodes episodes (the last whole Figure 7's
-settings unless --task-set says otherwise), logs the next --log-steps steps of every lane, and prints per lane the
-share of solved episodes over the last third of the run beside the mean cross-axis energy while its skills run
-(per skill, and over all), and the correlation of the two over the lanes (docs/tasks.md, session 11).
+This script runs the task phase of a development snapshot for --episodes episodes (the whole Figure 7's settings
+of docs/tasks.md unless --task-set says otherwise), logs the next --log-steps steps of every lane, and prints per
+lane the share of solved episodes over the last third of the run beside the mean cross-axis energy while its skills
+run (per skill, and over all; `imrl_jax.analysis.skill_energy.cross_axis_energy`), and the correlation of the two
+over the lanes (docs/tasks.md).
 
-    python experiments/skill_energy.py results/development/<run>/snapshot_100000.npz [--episodes 1500]
+    python experiments/studies/skill_energy.py results/development/<run>/snapshot_100000.npz [--episodes 1500]
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imrl_jax.agents import tasks as T
+from imrl_jax.agents import skills as S
+from imrl_jax.agents.protocol import records_to_arrays
+from imrl_jax.agents.skill_agent import SkillAgent, TaskConfig
+from imrl_jax.analysis.skill_energy import cross_axis_energy
 from imrl_jax.config import with_overrides
 from imrl_jax.envs.multivalley import MultiValley
+from imrl_jax.runtime.lanes import chunk_for, run_lanes
 
-SETTINGS = ("options.gamma=0.999", "qlearning.gamma=0.999", "timeout_reset=true")  # the session 9/10 Figure 7
+# The whole Figure 7's settings (docs/tasks.md): discount 0.999 for every task-phase learner, a fresh start after a
+# timeout.
+SETTINGS = ("options.gamma=0.999", "qlearning.gamma=0.999", "protocol.timeout_reset=true")
 
 
 def run_and_log(snapshot: str, seeds: list[int], episodes: int, log_steps: int, overrides: list[str]):
     """Task phase for `episodes` episodes, then `log_steps` more steps logged: (record arrays, log dict, skills)."""
-    cfg = with_overrides(T.TaskConfig(), [*overrides, f"n_episodes={episodes}"])
-    snap = T.read_snapshot(snapshot)
-    skills = T.stack_skills([T.skills_from_snapshot(snap, i, cfg, snapshot) for i in seeds], cfg.n_valleys)
-    agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]))
+    cfg = with_overrides(TaskConfig(), [*overrides, f"protocol.n_episodes={episodes}"])
+    snap = S.read_snapshot(snapshot)
+    skills = S.stack_skills([S.skills_from_snapshot(snap, i, cfg, snapshot) for i in seeds], cfg.protocol.n_valleys)
+    agent = SkillAgent(cfg, int(skills.option_w.shape[1]))
     carry = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]), skills)
-    carry, _, _ = T.run_lanes(agent.run_chunk, carry, skills, episodes, cfg.chunk_steps, T.step_cap(cfg), True,
-                              "skill_energy")
-    record = T.records_to_arrays(carry.record)
+    p = cfg.protocol
+    carry, _, _ = run_lanes(chunk_for(agent), carry, skills, episodes, p.chunk_steps, p.step_cap, True, "skill_energy")
+    record = records_to_arrays(carry.record)
 
     def log(st, sk):
         key, k = jax.random.split(st.key)
         us = jax.random.uniform(k, (log_steps, agent.n_uniforms))
 
         def body(c, u):  # the state a step starts from, and the choice that acted in that step
-            n = agent.agent_step(c, sk, u)
+            n = agent.step(c, sk, u)
             return n, (c.env_state.position, c.env_state.velocity, n.choice)
 
         return jax.lax.scan(body, st.replace(key=key), us)[1]
@@ -56,30 +64,8 @@ def run_and_log(snapshot: str, seeds: list[int], episodes: int, log_steps: int, 
     return record, {"pos": pos, "vel": vel, "choice": choice}, skills
 
 
-def cross_axis_energy(env: MultiValley, table, pos, vel, choice, min_steps: int = 200):
-    """Per skill between two neighbouring valleys that ran at least `min_steps` logged steps in its source valley:
-    {(a, b): mean cross-axis energy}, and the mean over all those steps."""
-    energy = env.axis_energy(pos, vel)
-    valley = np.asarray(env.valley_index(pos))
-    valley_of = T.cluster_valleys(env, table)
-    src, dst, ok = (np.asarray(getattr(table, f)) for f in ("option_src", "option_dst", "option_valid"))
-    per, chunks = {}, []
-    for o in np.flatnonzero(ok):
-        if o == 0 or not (0 <= src[o] < len(valley_of) and 0 <= dst[o] < len(valley_of)):
-            continue
-        a, b = int(valley_of[src[o]]), int(valley_of[dst[o]])
-        n = env.n_valleys
-        if a == b or (a % n != b % n and a // n != b // n):
-            continue  # not two neighbours (a diagonal pair has no single axis)
-        cross = 1 if a % n != b % n else 0  # a and b differ in x: the skill pumps x, y is across
-        m = (choice == o) & (valley == a)
-        if m.sum() >= min_steps:
-            per[(a, b)] = float(energy[m, cross].mean())
-            chunks.append(energy[m, cross])
-    return per, (float(np.concatenate(chunks).mean()) if chunks else float("nan"))
-
-
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("snapshot")
     ap.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="development seed indices")

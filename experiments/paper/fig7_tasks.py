@@ -1,70 +1,58 @@
 """Figure 7 of the paper: the task phase on the multi-valley (12 tasks, 5 000 episodes), skills from developmental
 periods of 10 000 … 150 000 steps under novelty and prediction error, against the "No skills" flat agent.
 
-    python experiments/fig7_tasks.py                          # 10 seeds, 5 000 episodes, all settings
-    python experiments/fig7_tasks.py --quick                  # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
-    python experiments/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
+    python experiments/paper/fig7_tasks.py                    # 10 seeds, 5 000 episodes, all settings
+    python experiments/paper/fig7_tasks.py --quick            # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
+    python experiments/paper/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
 
-The settings of the last whole Figure 7 (docs/tasks.md, sessions 9 to 14): discount 0.999 for every learner of the task
-phase and the skills, and after a timeout a fresh task from rest in its start floor:
+The settings of the whole Figure 7 in docs/tasks.md: discount 0.999 for every learner of the task phase and the
+skills, and after a timeout a fresh task from rest in its start floor:
 
-    python experiments/fig7_tasks.py --dev-set options.gamma=0.999 --task-set options.gamma=0.999 \
+    python experiments/paper/fig7_tasks.py --dev-set options.gamma=0.999 --task-set options.gamma=0.999 \
         --task-set qlearning.gamma=0.999 --flat-set qlearning.gamma=0.999 \
-        --task-set timeout_reset=true --flat-set timeout_reset=true --out results/fig7_reset
+        --task-set protocol.timeout_reset=true --flat-set protocol.timeout_reset=true --out results/fig7_reset
 
-Development snapshots come from imrl_jax.agents.development.run_or_load (cached under --runs); each task-phase run
+Development snapshots come from imrl_jax.runtime.development.run_or_load (cached under --runs); each task-phase run
 is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
---out/checkpoint_<settings>.pkl (every 5 minutes): the same command started again after an interruption continues
+--out/checkpoint_<settings>.npz (every 5 minutes): the same command started again after an interruption continues
 from there. On a CPU the lanes of every setting run through one batch of --pool-batch lanes per core (--batch
-pool, the default: a finished lane's slot goes to the next lane of the queue, imrl_jax.agents.lane_pool, and lanes
+pool, the default: a finished lane's slot goes to the next lane of the queue, imrl_jax.runtime.lane_pool, and lanes
 with fewer skills than valleys, or none, batch apart; finished lanes are kept in --out/<setting>/lane_<k>.npz and the
-pools' state in --out/pool_*.pkl); with --batch setting the settings run side by side, one process per core,
+pools' state in --out/pool_*.npz); with --batch setting the settings run side by side, one process per core,
 queueing for the cores longest first (--processes). A setting whose lanes start from the same skills as another's is
-run once. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured numbers.
+run once. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured numbers
+(--quick writes to --out if given, else to results/fig7_quick).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from imrl_jax.agents import lane_pool as LP
-from imrl_jax.agents import tasks as T
-from imrl_jax.agents.development import DevelopmentConfig, processes_for, run_or_load
-from imrl_jax.agents.flat import FlatConfig, run_flat
-from imrl_jax.analysis import results as results_io
-from imrl_jax.analysis.results import mean_sem, write_json
+from imrl_jax import files
+from imrl_jax.agents import skills as S
+from imrl_jax.agents.baselines import estimate_optimal_steps
+from imrl_jax.agents.development import DevelopmentConfig
+from imrl_jax.agents.flat import FlatConfig
+from imrl_jax.agents.protocol import PhaseConfig, TaskResults, load_task_results
+from imrl_jax.agents.skill_agent import TaskConfig
+from imrl_jax.analysis.fig7 import PAPER, episode_windows, smooth, synthetic_snapshot
+from imrl_jax.analysis.results import mean_sem
 from imrl_jax.config import to_dict, with_overrides
 from imrl_jax.envs.multivalley import EnvParams
-from imrl_jax.runtime import cpu_cores, map_on_cores
+from imrl_jax.runtime import lane_pool as LP
+from imrl_jax.runtime.cores import cpu_cores, map_on_cores, processes_for
+from imrl_jax.runtime.development import run_or_load
+from imrl_jax.runtime.tasks import run_and_save, run_flat, run_tasks_batch
 
 MOTIVATIONS = ("novelty", "prediction_error")
 DEV_STEPS = (10_000, 30_000, 50_000, 100_000, 150_000)
-PAPER = {  # paper §4.1.3, Fig. 7
-    10_000: "faster than flat at first, converges to considerably worse policies",
-    30_000: "novelty: close to optimal; prediction error: not",
-    50_000: "both approach the optimum considerably faster than flat, end slightly above the optimum (steps)",
-    "flat": "reaches the optimum after about 5 000 episodes",
-}
-WINDOWS = ((0, 100), (0, 500), (500, 1000), (1000, 2000))  # episode ranges compared with flat
-
-
-def smooth(x: np.ndarray, width: int) -> np.ndarray:
-    """Moving average over episodes (last axis), 'valid' part only; NaN-aware."""
-    if width <= 1 or x.shape[-1] < width:
-        return x
-    ok = np.isfinite(x)
-    c = np.cumsum(np.where(ok, x, 0.0), axis=-1)
-    n = np.cumsum(ok, axis=-1)
-    pad = np.zeros(x.shape[:-1] + (1,))
-    c, n = np.concatenate([pad, c], -1), np.concatenate([pad, n], -1)
-    s, k = c[..., width:] - c[..., :-width], n[..., width:] - n[..., :-width]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(k > 0, s / np.maximum(k, 1), np.nan)
 
 
 def _flat_keys(d, prefix=""):
@@ -77,11 +65,11 @@ def _flat_keys(d, prefix=""):
     return out
 
 
-def load_same_config(folder: Path, config) -> T.TaskResults:
+def load_same_config(folder: Path, config) -> TaskResults:
     """Finished results from `folder`, refusing results of another config (they would mix into the figure
     silently). The development snapshot a skill run started from is not part of its config: a new --dev-set needs
     a new --out."""
-    stored = results_io.read_json(folder / results_io.CONFIG_FILE)["config"]
+    stored = files.read_json(folder / files.CONFIG_FILE)["config"]
     want = json.loads(json.dumps(to_dict(config), default=str))
     if stored != want:
         # A field added after the results were written counts as having had its default value then.
@@ -91,12 +79,12 @@ def load_same_config(folder: Path, config) -> T.TaskResults:
     if stored != want and diff:
         raise SystemExit(f"{folder} holds results of another config (differs in {', '.join(diff)}); "
                          "choose another --out or delete that folder")
-    return T.load_task_results(folder)
+    return load_task_results(folder)
 
 
 def cached(folder: Path, run, config):
     """The finished results in `folder` if they were made with `config` (`load_same_config`), else run and save."""
-    if results_io.is_finished(folder):
+    if files.is_finished(folder):
         return load_same_config(folder, config), True
     res = run()
     res.save(folder)
@@ -104,6 +92,7 @@ def cached(folder: Path, run, config):
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=10, help="seeds per setting (default 10, as in the paper)")
     ap.add_argument("--episodes", type=int, default=5_000, help="episodes (default 5 000, as in the paper)")
@@ -113,12 +102,13 @@ def main(argv=None):
     ap.add_argument("--smooth", type=int, default=50, help="moving-average width in episodes for the plot")
     ap.add_argument("--batch", choices=("pool", "setting", "all"), default="pool",
                     help="pool: every setting's lanes through one full batch per process, a finished lane's slot "
-                         "taken by the next lane (imrl_jax.agents.lane_pool); setting: the seeds of one setting per "
+                         "taken by the next lane (imrl_jax.runtime.lane_pool); setting: the seeds of one setting per "
                          "call; all: all skill settings in one call")
     ap.add_argument("--pool-batch", type=int, default=LP.POOL_BATCH,
                     help=f"lanes per batch with --batch pool (default {LP.POOL_BATCH})")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat agent")
-    ap.add_argument("--out", default="results/fig7")
+    ap.add_argument("--out", default=None,
+                    help="results folder (default results/fig7; with --quick, results/fig7_quick)")
     ap.add_argument("--dev-set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a DevelopmentConfig value (dotted, repeatable), e.g. --dev-set options.init_value=0")
     ap.add_argument("--task-set", action="append", default=[], metavar="KEY=VALUE",
@@ -138,10 +128,11 @@ def main(argv=None):
     if args.quick:
         args.seeds, args.episodes, args.dev_steps, args.max_episode_steps = 2, 30, [10_000], 2_000
         args.smooth = 5
-        args.out = args.out + "_quick"
+    if args.out is None:
+        args.out = "results/fig7_quick" if args.quick else "results/fig7"
     try:  # refuse bad overrides before any work
         with_overrides(DevelopmentConfig(), args.dev_set)
-        with_overrides(T.TaskConfig(), args.task_set)
+        with_overrides(TaskConfig(), args.task_set)
         with_overrides(FlatConfig(), args.flat_set)
     except (TypeError, ValueError) as e:
         ap.error(str(e))
@@ -158,7 +149,7 @@ def main(argv=None):
     # Development snapshots: the default config (150 000 steps) shares its cache with Figures 5 and 6.
     snapshots = {}
     t0 = time.perf_counter()
-    for m in args.motivations:
+    for m in tqdm(args.motivations, desc="development", unit="motivation"):
         dev_steps = sorted(set(args.dev_steps))
         default = DevelopmentConfig()
         if set(dev_steps) <= set(default.snapshot_steps) and max(dev_steps) == default.total_steps:
@@ -175,12 +166,12 @@ def main(argv=None):
     timings["development_s"] = time.perf_counter() - t0
 
     # Task phase over the skills.
-    tcfg = with_overrides(T.TaskConfig(n_episodes=args.episodes, env=env), args.task_set)
-    results: dict[str, T.TaskResults] = {}
+    tcfg = with_overrides(TaskConfig(protocol=PhaseConfig(n_episodes=args.episodes, env=env)), args.task_set)
+    results: dict[str, TaskResults] = {}
     t0 = time.perf_counter()
     keys = [(m, d) for m in args.motivations for d in sorted(set(args.dev_steps))]
     labels = {k: f"{k[0]}_{k[1]}" for k in keys}
-    todo = [k for k in keys if not results_io.is_finished(out / labels[k])]
+    todo = [k for k in keys if not files.is_finished(out / labels[k])]
     for k in keys:
         if k not in todo:
             results[labels[k]] = load_same_config(out / labels[k], tcfg)
@@ -188,7 +179,7 @@ def main(argv=None):
     # seed had an established skill by then) gives the same results: it is run once and copied.
     same_as, by_digest = {}, {}
     for k in todo:
-        d = T.skills_digest(snapshots[k], seeds, tcfg)
+        d = S.skills_digest(snapshots[k], seeds, tcfg)
         if d in by_digest:
             same_as[k] = by_digest[d]
             print(f"{labels[k]}: same skills as {labels[by_digest[d]]}; its results are reused")
@@ -196,14 +187,14 @@ def main(argv=None):
             by_digest[d] = k
     to_run = [k for k in todo if k not in same_as]
     groups = [to_run] if args.batch == "all" and to_run else [[k] for k in to_run]
-    fcfg = with_overrides(FlatConfig(n_episodes=args.episodes, env=env), args.flat_set)
+    fcfg = with_overrides(FlatConfig(protocol=PhaseConfig(n_episodes=args.episodes, env=env)), args.flat_set)
     # Longest first, so that the queue of settings balances over the processes: short developmental periods give
     # the longest episodes, prediction error's longer than novelty's (docs/tasks.md); flat steps fastest.
     order = sorted(to_run, key=lambda k: (k[1], k[0] != "prediction_error"))
-    items = [(tcfg, snapshots[k], seeds, labels[k], out / labels[k], out / f"checkpoint_{labels[k]}.pkl")
+    items = [(tcfg, snapshots[k], seeds, labels[k], out / labels[k], out / f"checkpoint_{labels[k]}.npz")
              for k in order]
-    if not args.no_flat and not results_io.is_finished(out / "flat"):
-        items.append((fcfg, None, seeds, "flat", out / "flat", out / "checkpoint_flat.pkl"))
+    if not args.no_flat and not files.is_finished(out / "flat"):
+        items.append((fcfg, None, seeds, "flat", out / "flat", out / "checkpoint_flat.npz"))
     processes = min(args.processes or processes_for(len(items)), len(items))
     parallel = args.batch == "setting" and processes > 1
     timings["processes"] = processes if parallel else 1
@@ -211,22 +202,22 @@ def main(argv=None):
         processes = args.processes or len(cpu_cores())
         timings["processes"] = processes
         run_pool_figure(tcfg, fcfg, [(labels[k], snapshots[k]) for k in order], seeds, out, processes,
-                        args.pool_batch, flat=not args.no_flat and not results_io.is_finished(out / "flat"))
+                        args.pool_batch, flat=not args.no_flat and not files.is_finished(out / "flat"))
         for k in to_run:
             results[labels[k]] = load_same_config(out / labels[k], tcfg)
         groups = []
     elif parallel:
         # One setting per process, each pinned to a core of its own; the settings queue for the cores
         # (map_on_cores). The flat agent is one of them, and is read back below.
-        map_on_cores(T.run_and_save, [(([item],), {}) for item in items], cores=cpu_cores()[:processes])
+        map_on_cores(run_and_save, [(([item],), {}) for item in items], cores=cpu_cores()[:processes])
         for k in to_run:
             results[labels[k]] = load_same_config(out / labels[k], tcfg)
         groups = []
     for group in groups:
         names = [labels[k] for k in group]
         # An interrupted call continues from this file when the same command is run again.
-        runs = T.run_tasks_batch(tcfg, [(snapshots[k], seeds, seeds) for k in group], names,
-                                 checkpoint=out / f"checkpoint_{'+'.join(names)}.pkl")
+        runs = run_tasks_batch(tcfg, [(snapshots[k], seeds, seeds) for k in group], names,
+                                 checkpoint=out / f"checkpoint_{'+'.join(names)}.npz")
         for k, r in zip(group, runs, strict=True):
             r.save(out / labels[k])
             results[labels[k]] = r
@@ -239,19 +230,19 @@ def main(argv=None):
 
     if not args.no_flat:
         t0 = time.perf_counter()
-        results["flat"], _ = cached(out / "flat", lambda: run_flat(fcfg, seeds, checkpoint=out / "checkpoint_flat.pkl"),
+        results["flat"], _ = cached(out / "flat", lambda: run_flat(fcfg, seeds, checkpoint=out / "checkpoint_flat.npz"),
                                     fcfg)
         timings["flat_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    ref = T.estimate_optimal_steps(n_starts=100)
+    ref = estimate_optimal_steps(n_starts=100)
     timings["reference_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
 
     summary = summarise(results, ref, args)
     summary["timings"] = timings
     summary["run_timings"] = {k: r.timings | {"total_steps": r.total_steps} for k, r in results.items()}
-    write_json(out / "summary.json", summary)
+    files.write_json(out / "summary.json", summary)
     plot(results, ref, args, out / "fig7_tasks.png")
     print(f"\nwrote {out / 'fig7_tasks.png'} and {out / 'summary.json'}; wall time {timings['total_s']:.0f} s "
           f"(development {timings['development_s']:.0f} s, skills {timings['skills_s']:.0f} s, "
@@ -271,18 +262,19 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     groups: dict[str, list[str]] = {}  # per setting, its lanes' groups (`lane_pool.lane_group`)
     parts_of_group: dict[str, list] = {}
     for lab, snap in settings:
-        snapshot = T.read_snapshot(snap)
+        snapshot = S.read_snapshot(snap)
         for i in range(len(seeds)):
-            part = T.skills_from_snapshot(snapshot, i, tcfg, str(snap))
-            g = LP.lane_group(part, tcfg.n_valleys)
+            part = S.skills_from_snapshot(snapshot, i, tcfg, str(snap))
+            g = LP.lane_group(part, tcfg.protocol.n_valleys)
             groups.setdefault(lab, []).append(g)
             parts_of_group.setdefault(g, []).append(part)
     # Each group's option and cluster capacities are those of its own lanes.
-    cap = {g: T.skills_capacity(p, tcfg.n_valleys) for g, p in parts_of_group.items()} or {"": T.Capacity(1, 1, 1, 2)}
+    n_valleys = tcfg.protocol.n_valleys
+    cap = {g: S.skills_capacity(p, n_valleys) for g, p in parts_of_group.items()} or {"": S.Capacity(1, 1, 1, 2)}
     del parts_of_group  # every lane's skills: not to be held while the workers run
     resume, held = LP.resume_items(out)
     items = ([{"kind": "flat", "label": "flat", "seeds": seeds, "folder": str(out / "flat"),
-               "checkpoint": str(out / "checkpoint_flat.pkl")}] if flat else [])
+               "checkpoint": str(out / "checkpoint_flat.npz")}] if flat else [])
     items = resume + items + [it for lab, snap in settings
                               for it in LP.lane_items(lab, snap, seeds, out / lab, groups[lab])
                               if (lab, it["index"]) not in held]
@@ -301,7 +293,7 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     else:
         LP.pool_worker(str(out), tcfg, fcfg, batch)
     for lab, _ in settings:
-        if not results_io.is_finished(out / lab):
+        if not files.is_finished(out / lab):
             LP.collect(tcfg, lab, seeds, out / lab)
     for name in (LP.WorkQueue.FILE, LP.WorkQueue.LOCK):  # the queue is empty once the workers are done
         (out / name).unlink(missing_ok=True)
@@ -312,7 +304,7 @@ def bench(steps: int, runs: str) -> None:
     150 000-step snapshot if there is one, else on a synthetic table of 400 nodes and 8 skills."""
     snap = None
     for p in sorted(Path(runs).glob("*/snapshot_150000.npz")):
-        snap = T.read_snapshot(p)
+        snap = S.read_snapshot(p)
         print(f"bench: skills of {p}")
         break
     if snap is None:
@@ -322,43 +314,17 @@ def bench(steps: int, runs: str) -> None:
     chunk = min(steps, 20_000)
     steps = max(chunk, steps // chunk * chunk)
     for lanes in (10, 100):
-        cap = dict(n_episodes=100_000, chunk_steps=chunk, max_total_steps=steps)
-        t = T.run_tasks_batch(T.TaskConfig(**cap), [(snap, list(range(lanes)), [i % n_dev for i in range(lanes)])],
+        cap = PhaseConfig(n_episodes=100_000, chunk_steps=chunk, max_total_steps=steps)
+        t = run_tasks_batch(TaskConfig(protocol=cap), [(snap, list(range(lanes)), [i % n_dev for i in range(lanes)])],
                               ["bench"], progress=False)[0]
-        f = run_flat(FlatConfig(**cap), list(range(lanes)), progress=False)
+        f = run_flat(FlatConfig(protocol=cap), list(range(lanes)), progress=False)
         print(f"  {lanes:3d} lanes x {steps} steps: skills {t.timings['steps_per_s_after_compile']:9.0f} lane-steps/s "
               f"(compile {t.timings['compile_s']:.1f} s), flat {f.timings['steps_per_s_after_compile']:9.0f} "
               f"lane-steps/s (compile {f.timings['compile_s']:.1f} s)", flush=True)
 
 
-def synthetic_snapshot(n_nodes: int = 400, seed: int = 0) -> dict:
-    """Random nodes labelled by their valley, one fresh skill per ordered pair of adjacent valleys."""
-    import jax
-
-    from imrl_jax.envs.multivalley import MultiValley
-    from imrl_jax.learn import cmac
-
-    env = MultiValley(2)
-    rng = np.random.default_rng(seed)
-    nodes = rng.uniform(0, 1, (n_nodes, 4)).astype(np.float32)
-    low, high = env.bounds
-    valley = np.asarray(env.valley_index(low[:2] + nodes[:, :2] * (high[:2] - low[:2]))).astype(np.int32)
-    pairs = [(0, 1), (1, 0), (0, 2), (2, 0), (1, 3), (3, 1), (2, 3), (3, 2)]
-    o = 32
-    src, dst, ov = np.full(o, -1, np.int32), np.full(o, -1, np.int32), np.zeros(o, bool)
-    ov[0] = True
-    for k, (a, b) in enumerate(pairs):
-        src[k + 1], dst[k + 1], ov[k + 1] = a, b, True
-    p = cmac.make(jax.random.PRNGKey(seed), (7, 7, 5, 5), 10, o)
-    one = {"option_w": np.asarray(cmac.init_weights(p, 4, -100.0)), "option_offsets": np.asarray(p.offsets),
-           "table/nodes": nodes, "table/node_cluster": valley, "table/node_valid": np.ones(n_nodes, bool),
-           "table/option_src": src, "table/option_dst": dst, "table/option_valid": ov}
-    return {k: v[None] for k, v in one.items()}
-
-
 def summarise(results, ref, args) -> dict:
-    n = args.episodes
-    windows = list(dict.fromkeys([(a, min(b, n)) for a, b in WINDOWS if a < n] + [(max(0, n - 500), n)]))
+    windows = episode_windows(args.episodes)
     summary: dict = {"optimal_estimate": {"mean": ref["mean"], "per_task": ref["per_task"].tolist(),
                                           "method": "hand-made energy-pumping controller, best brake speed per task"}}
     print(f"\nReference line: controller estimate of the optimum {ref['mean']:.0f} steps per episode "

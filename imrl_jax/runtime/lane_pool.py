@@ -1,10 +1,10 @@
 """A pool of task-phase lanes: many settings' seeds through one batch of fixed size (Figure 7's speed).
 
 `run_tasks_batch` runs one setting's lanes together until the slowest is done; as lanes finish the batch shrinks,
-and a step of few lanes costs far more per lane (in the whole Figure 7 of session 13, 7.4 µs per lane-step with
+and a step of few lanes costs far more per lane (in a whole Figure 7, 7.4 µs per lane-step with
 one lane left against 2.5 with ten). The pool keeps its batch full instead: every lane of every setting is an item
 of a `WorkQueue` that the worker processes share, and when a lane has its episodes the next item takes its slot.
-A lane's numbers do not depend on the batch it runs in nor on the batch's capacities (`tasks.Capacity`; tested),
+A lane's numbers do not depend on the batch it runs in nor on the batch's capacities (`skills.Capacity`; tested),
 so each setting's results are those of `run_tasks_batch` on its own, bit for bit.
 
     queue = WorkQueue.create(folder, [*lane_items(label, snapshot, seeds, folder / label), ...], capacity)
@@ -19,8 +19,8 @@ Lanes come in groups (`lane_group`): a lane with fewer skills than valleys choos
 so its top level works on every step, and a batch pays that for all its lanes; a lane without skills needs neither
 skill values nor the nearest-node search, which the others' need. A batch therefore holds lanes of one group only
 (it shrinks rather than take a lane of another), and each group has its own capacities (the queue's
-`capacities`): lanes with few skills run with few option slots (docs/tasks.md, session 15), lanes without skills
-with one, which leaves out the skills' part of the step (session 17).
+`capacities`): lanes with few skills run with few option slots (docs/runtime.md), lanes without skills
+with one, which leaves out the skills' part of the step.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import contextlib
 import dataclasses
 import fcntl
 import functools
+import logging
 import os
 import time
 import uuid
@@ -41,16 +42,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imrl_jax.agents import tasks as T
-from imrl_jax.analysis import results as results_io
+from imrl_jax import files
+from imrl_jax.agents.protocol import TaskResults, records_to_arrays
+from imrl_jax.agents.skill_agent import SkillAgent, TaskConfig
+from imrl_jax.agents.skills import Capacity, read_snapshot, skills_from_snapshot, stack_skills
+from imrl_jax.runtime.lanes import Chunk, run_signature
+from imrl_jax.runtime.tasks import run_flat
+from imrl_jax.runtime.variates import variate_block
+
+log = logging.getLogger(__name__)
 
 NONE, FEW, MANY = "none", "few", "many"  # lane groups (`lane_group`)
 # Lanes per batch. Since the top level and the full search work apart for the few lanes that need them
 # (`tasks.FEW_LANES`), a lane-step costs less in a larger batch: 1.32 µs at 10 lanes, 1.17 at 15, 1.12 at 20
-# (session 18; 1.42, 1.44 and 1.38 before).
+# (1.42, 1.44 and 1.38 before the few-lanes paths).
 POOL_BATCH = 20
 HAND_OVER_POLL_S = 1.0  # how often a worker with lanes looks whether another waits for some (`WorkQueue.wanted`)
-# What compiling the chunk for a new batch size costs, s (session 18: 4–8 s for the figure's lanes with skills): a
+# What compiling the chunk for a new batch size costs, s (4–8 s for the figure's lanes with skills): a
 # batch that loses lanes keeps its size, with copies of a lane in their rows, where running those copies until its
 # next lane ends would cost less (`batch_rows`).
 COMPILE_S = 6.0
@@ -89,7 +97,7 @@ class WorkQueue:
         self.folder = Path(folder)
 
     @classmethod
-    def create(cls, folder: str | Path, items: Sequence[dict], capacity: T.Capacity | dict[str, T.Capacity]
+    def create(cls, folder: str | Path, items: Sequence[dict], capacity: Capacity | dict[str, Capacity]
                ) -> WorkQueue:
         caps = dict(capacity) if isinstance(capacity, dict) else {"": capacity}
         missing = sorted({it.get("group", "") for it in items if it["kind"] == "lane"} - set(caps))
@@ -98,7 +106,7 @@ class WorkQueue:
         q = cls(folder)
         q.folder.mkdir(parents=True, exist_ok=True)
         with q._locked():
-            results_io.write_json(q.folder / cls.FILE, {"capacities": {g: list(c) for g, c in caps.items()},
+            files.write_json(q.folder / cls.FILE, {"capacities": {g: list(c) for g, c in caps.items()},
                                                         "items": list(items)})
         return q
 
@@ -112,18 +120,18 @@ class WorkQueue:
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
     @property
-    def capacities(self) -> dict[str, T.Capacity]:
+    def capacities(self) -> dict[str, Capacity]:
         """The capacities of each lane group."""
-        data = results_io.read_json(self.folder / self.FILE)
-        return {g: T.Capacity(*c) for g, c in data["capacities"].items()}
+        data = files.read_json(self.folder / self.FILE)
+        return {g: Capacity(*c) for g, c in data["capacities"].items()}
 
     @property
-    def capacity(self) -> T.Capacity:
+    def capacity(self) -> Capacity:
         """One capacity for every lane: the only group's, or with several groups the largest of each field."""
         caps = list(self.capacities.values())
-        return T.Capacity(*(max(c[i] for c in caps) for i in range(len(caps[0]))))
+        return Capacity(*(max(c[i] for c in caps) for i in range(len(caps[0]))))
 
-    # Hand-over at the end of a run (session 17): a worker whose queue and batch are empty while another still
+    # Hand-over at the end of a run: a worker whose queue and batch are empty while another still
     # runs lanes asks for some (`wait_for_item`); the other, at its next chunk, writes half its batch to a pool
     # checkpoint file and queues it as a "resume" item (`hand_over`). The queue's "workers" are the pids of the
     # workers running, its "wanted" those waiting for lanes.
@@ -131,39 +139,39 @@ class WorkQueue:
     def register(self, name: str) -> None:
         """`name` (this process) runs lanes of this queue until `unregister`."""
         with self._locked():
-            data = results_io.read_json(self.folder / self.FILE)
+            data = files.read_json(self.folder / self.FILE)
             data.setdefault("workers", {})[name] = os.getpid()
-            results_io.write_json(self.folder / self.FILE, data)
+            files.write_json(self.folder / self.FILE, data)
 
     def unregister(self, name: str) -> None:
         with self._locked():
-            data = results_io.read_json(self.folder / self.FILE)
+            data = files.read_json(self.folder / self.FILE)
             data.get("workers", {}).pop(name, None)
             data["wanted"] = [w for w in data.get("wanted", []) if w != name]
-            results_io.write_json(self.folder / self.FILE, data)
+            files.write_json(self.folder / self.FILE, data)
 
     def wanted(self) -> bool:
         """Whether a live worker waits for lanes and the queue has no item (one could take instead, or one
         handed over to it already)."""
-        data = results_io.read_json(self.folder / self.FILE)
+        data = files.read_json(self.folder / self.FILE)
         workers = data.get("workers", {})
         return not data["items"] and any(_alive(workers.get(w)) for w in data.get("wanted", []))
 
     def hand_over(self, item: dict) -> None:
         """Queue `item` (the lanes a worker gives up) for the first waiting worker (its "to": no other claims it)."""
         with self._locked():
-            data = results_io.read_json(self.folder / self.FILE)
+            data = files.read_json(self.folder / self.FILE)
             workers = data.get("workers", {})
             to = next((w for w in data.get("wanted", []) if _alive(workers.get(w))), None)
             data["items"].append({**item, "to": to} if to is not None else item)
-            results_io.write_json(self.folder / self.FILE, data)
+            files.write_json(self.folder / self.FILE, data)
 
     def wait_for_item(self, name: str, poll_s: float = 0.5) -> dict | None:
         """For a worker with nothing left to run: the next item, waiting (and saying so in "wanted") while another
         live worker of the queue still runs lanes it might hand over; None once no other worker runs any."""
         while True:
             with self._locked():
-                data = results_io.read_json(self.folder / self.FILE)
+                data = files.read_json(self.folder / self.FILE)
                 workers = data.get("workers", {})
                 wanted = [w for w in data.get("wanted", []) if w != name]
                 k = next((i for i, it in enumerate(data["items"]) if it.get("to", name) == name), None)
@@ -173,7 +181,7 @@ class WorkQueue:
                 if item is None and others:
                     wanted.append(name)
                 data["wanted"] = wanted
-                results_io.write_json(self.folder / self.FILE, data)
+                files.write_json(self.folder / self.FILE, data)
             if item is not None or not others:
                 return item
             time.sleep(poll_s)
@@ -183,13 +191,13 @@ class WorkQueue:
         when it is given, and items handed over to another worker than `name`), removed from the queue; None if
         none."""
         with self._locked():
-            data = results_io.read_json(self.folder / self.FILE)
+            data = files.read_json(self.folder / self.FILE)
             for i, item in enumerate(data["items"]):
                 other = group is not None and item["kind"] == "lane" and item.get("group", "") != group
                 other = other or item.get("to", name) != name
                 if (resume_ok or item["kind"] != "resume") and not other:
                     del data["items"][i]
-                    results_io.write_json(self.folder / self.FILE, data)
+                    files.write_json(self.folder / self.FILE, data)
                     return item
         return None
 
@@ -218,17 +226,17 @@ def _row(tree, i: int):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-def _signature(config, caps: dict[str, T.Capacity]) -> dict:
-    return T.run_signature(config, layout="action_last", variates=T.variate_block(config.chunk_steps),
-                           choice_draw="u2", capacities={g: list(c) for g, c in sorted(caps.items())}, pool=True,
-                           lane_state="node")  # session 16: the lane state carries its nearest node
+def _signature(config, caps: dict[str, Capacity]) -> dict:
+    return run_signature(config, layout="action_last", variates=variate_block(config.protocol.chunk_steps),
+                         choice_draw="u2", capacities={g: list(c) for g, c in sorted(caps.items())}, pool=True,
+                         lane_state="node")  # the lane state carries its nearest node
 
 
 def lane_group(parts: tuple, n_valleys: int = 2) -> str:
     """NONE for a lane without skills (its capacity, one option slot, makes its agent `skill_free`: no skill
     values, no nearest-node search), FEW for one with fewer skills than the domain has valleys (some valley has
     none: there the top level chooses a primitive action on every step), else MANY. parts:
-    `tasks.skills_from_snapshot` of the lane."""
+    `skills.skills_from_snapshot` of the lane."""
     table = parts[0]
     n_skills = int(np.count_nonzero(np.asarray(table["option_valid"])[1:]))  # slot 0 is exploration
     return NONE if n_skills == 0 else FEW if n_skills < n_valleys**2 else MANY
@@ -250,14 +258,14 @@ def _lane_file(folder: str | Path, index: int) -> Path:
     return Path(folder) / f"lane_{index}.npz"
 
 
-def collect(config: T.TaskConfig, label: str, seeds: Sequence[int], folder: str | Path) -> T.TaskResults:
+def collect(config: TaskConfig, label: str, seeds: Sequence[int], folder: str | Path) -> TaskResults:
     """A setting's results from the lane files the pool wrote into `folder`, saved there as `TaskResults`."""
     missing = [k for k in range(len(seeds)) if not _lane_file(folder, k).exists()]
     if missing:
         raise FileNotFoundError(f"{label}: lanes {missing} have no results in {folder} yet (run the pool again)")
-    rows = [results_io.read_npz(_lane_file(folder, k)) for k in range(len(seeds))]
+    rows = [files.read_npz(_lane_file(folder, k)) for k in range(len(seeds))]
     lane_steps, core_s = int(sum(int(r["steps"]) for r in rows)), float(sum(float(r["core_s"]) for r in rows))
-    res = T.TaskResults(config=config, seeds=[int(s) for s in seeds], label=label,
+    res = TaskResults(config=config, seeds=[int(s) for s in seeds], label=label,
                         steps_per_episode=np.stack([r["steps_per_episode"] for r in rows]),
                         tasks=np.stack([r["tasks"] for r in rows]), solved=np.stack([r["solved"] for r in rows]),
                         total_steps=int(max(int(r["steps"]) for r in rows)),
@@ -269,7 +277,7 @@ def collect(config: T.TaskConfig, label: str, seeds: Sequence[int], folder: str 
     return res
 
 
-def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, progress: bool = True,
+def run_pool(config: TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, progress: bool = True,
              checkpoint: str | Path | None = None, checkpoint_every_s: float = 300.0, flat_config=None,
              label: str = "pool") -> list[str]:
     """Claim items from `queue` and run them until it is empty: lanes through a batch of `batch` (a finished lane
@@ -282,18 +290,17 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
     caps = queue.capacities
     agents: dict[int, tuple] = {}  # option capacity -> (agent, jitted init, chunk)
 
-    def agent_for(cap: T.Capacity) -> tuple:
+    def agent_for(cap: Capacity) -> tuple:
         if cap.options not in agents:
-            agent = T.TaskAgent(config, cap.options)
-            agents[cap.options] = (agent, jax.jit(jax.vmap(agent.init)),
-                                   functools.partial(agent.run_chunk, donate=True))
+            agent = SkillAgent(config, cap.options)
+            agents[cap.options] = (agent, jax.jit(jax.vmap(agent.init)), functools.partial(Chunk(agent), donate=True))
         return agents[cap.options]
 
     def group_of(ln_or_item) -> str:
         item = ln_or_item.item if isinstance(ln_or_item, _Lane) else ln_or_item
         return item.get("group", "")
 
-    n_ep, cap_steps = config.n_episodes, T.step_cap(config)
+    n_ep, cap_steps = config.protocol.n_episodes, config.protocol.step_cap
     signature = _signature(config, caps)
     ckpt = Path(checkpoint) if checkpoint is not None else None
     pending: deque[_Lane] = deque()  # lanes of a resumed pool that wait for a slot
@@ -306,39 +313,43 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
     def parts_of(item: dict) -> tuple:
         if item["snapshot"] not in snapshots:  # lanes come a setting at a time: keep only the last snapshot read
             snapshots.clear()
-            snapshots[item["snapshot"]] = T.read_snapshot(item["snapshot"])
-        return T.skills_from_snapshot(snapshots[item["snapshot"]], int(item["index"]), config, item["snapshot"])
+            snapshots[item["snapshot"]] = read_snapshot(item["snapshot"])
+        return skills_from_snapshot(snapshots[item["snapshot"]], int(item["index"]), config, item["snapshot"])
 
     def start(item: dict) -> _Lane:
         ln = _Lane(item, parts_of(item))
         cap = caps[group_of(item)]
-        sk = T.stack_skills([ln.parts], config.n_valleys, cap)
+        sk = stack_skills([ln.parts], config.protocol.n_valleys, cap)
         ln.state = _row(_host(agent_for(cap)[1](jax.random.PRNGKey(int(item["seed"]))[None], sk)), 0)
         return ln
 
     def resume(path: Path) -> None:
-        ck = results_io.read_checkpoint(path)
-        if ck["signature"] != signature:
-            raise ValueError(f"{path} belongs to another run (its config or capacity differs); delete it")
-        for item, steps, core_s, state in ck["lanes"]:
-            pending.append(_Lane(item, parts_of(item), state=state, steps=steps, core_s=core_s))
+        # Each lane's state is read onto a fresh lane of its group (the same pytree and shapes).
+        ck, states = files.read_checkpoint(path, signature,
+                                           template=lambda ck: [start(e["item"]).state for e in ck["lanes"]])
+        for e, state in zip(ck["lanes"], states, strict=True):
+            pending.append(_Lane(e["item"], parts_of(e["item"]), state=state, steps=e["steps"], core_s=e["core_s"]))
         if progress:
-            print(f"[{label}] resumed {len(ck['lanes'])} lanes from {path}", flush=True)
+            log.info("[%s] resumed %d lanes from %s", label, len(ck["lanes"]), path)
+
+    def write_lanes(path: Path, lanes: list[_Lane]) -> None:
+        files.write_checkpoint(path, signature, {"lanes": [
+            {"item": ln.item, "steps": ln.steps, "core_s": ln.core_s} for ln in lanes]},
+            tree=[ln.state for ln in lanes])
 
     def write_ckpt() -> None:
-        results_io.write_checkpoint(ckpt, {"signature": signature, "lanes": [
-            (ln.item, ln.steps, ln.core_s, ln.state) for ln in [*slots, *pending]]})
+        write_lanes(ckpt, [*slots, *pending])
 
     def finish(ln: _Lane) -> None:
-        lengths, tasks_, solved = T.records_to_arrays(ln.state.record)
+        lengths, tasks_, solved = records_to_arrays(ln.state.record)
         path = _lane_file(ln.item["folder"], ln.item["index"])
         path.parent.mkdir(parents=True, exist_ok=True)
-        results_io.write_npz(path, {"steps_per_episode": lengths, "tasks": tasks_, "solved": solved,
+        files.write_npz(path, {"steps_per_episode": lengths, "tasks": tasks_, "solved": solved,
                                     "steps": np.int64(ln.steps), "core_s": np.float64(ln.core_s)})
         written.append(str(path))
         if progress:
-            print(f"[{label}] {ln.item['label']} lane {ln.item['index']} done: {ln.steps / 1e6:.1f} M steps, "
-                  f"{ln.core_s:.0f} core-s", flush=True)
+            log.info("[%s] %s lane %s done: %.1f M steps, %.0f core-s", label, ln.item["label"], ln.item["index"],
+                     ln.steps / 1e6, ln.core_s)
 
     def to_host(carry) -> None:
         host = _host(carry)
@@ -379,8 +390,6 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
                     if item is None:
                         break
                 if item["kind"] == "flat":
-                    from imrl_jax.agents.flat import run_flat
-
                     detach()  # the batch waits on the host meanwhile
                     r = run_flat(flat_config, item["seeds"], progress=progress, checkpoint=item.get("checkpoint"))
                     r.save(item["folder"])
@@ -412,30 +421,30 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
                 parts = [ln.parts for ln in slots] + [slots[0].parts] * copies
                 # Every batch of a group has the group's node slots, whichever lanes it holds: one shape per batch
                 # size, compiled once for both workers (trimmed to the batch's lanes, the slots changed with them and
-                # each change compiled anew; the search looks at every node on ~1 step in 10 only, session 17).
-                consts = T.stack_skills(parts, config.n_valleys, cap)
+                # each change compiled anew; the search looks at every node on ~1 step in 10 only).
+                consts = stack_skills(parts, config.protocol.n_valleys, cap)
                 carry = jax.tree.map(lambda *x: jnp.stack(x), *[ln.state for ln in slots + [slots[0]] * copies])
             shape = (rows, int(consts.nodes.valid.shape[1]), cap.options)
             tc = time.perf_counter()
             carry = chunk(carry, consts)
             counts = np.asarray(jax.device_get(carry.record.count))[: len(slots)]  # the copies' rows aside
             dt = time.perf_counter() - tc
-            total_steps += config.chunk_steps
+            total_steps += config.protocol.chunk_steps
             new = shape not in shapes_seen
             shapes_seen.add(shape)
             if not new:
-                lane_step_s = dt / (rows * config.chunk_steps)
+                lane_step_s = dt / (rows * config.protocol.chunk_steps)
             for ln, c in zip(slots, counts, strict=True):
-                ln.steps += config.chunk_steps
+                ln.steps += config.protocol.chunk_steps
                 ln.core_s += dt / len(slots)
                 ln.count = int(c)
             done = (counts >= n_ep) | (np.array([ln.steps for ln in slots]) >= cap_steps)
-            if progress and (done.any() or new or total_steps % (50 * config.chunk_steps) == 0):
-                print(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}"
-                      + (f" (+{rows - len(slots)} copies)" if rows > len(slots) else "") + f"  node slots {shape[1]}  "
-                      f"option slots {shape[2]}  "
-                      f"episodes {counts.min()}..{counts.max()} of {n_ep}"
-                      + (f"  (compiled, {dt:.1f} s)" if new else ""), flush=True)
+            if progress and (done.any() or new or total_steps % (50 * config.protocol.chunk_steps) == 0):
+                log.info(f"[{label}] {time.perf_counter() - t0:7.1f} s  lanes {len(slots):2d}"
+                         + (f" (+{rows - len(slots)} copies)" if rows > len(slots) else "")
+                         + f"  node slots {shape[1]}  option slots {shape[2]}  "
+                         f"episodes {counts.min()}..{counts.max()} of {n_ep}"
+                         + (f"  (compiled, {dt:.1f} s)" if new else ""))
             if done.any():
                 detach()
                 for ln, d in zip(slots, done, strict=True):
@@ -453,14 +462,13 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
                 # so an interruption in between runs them twice (the same numbers) rather than loses them.
                 detach()
                 give, slots = slots[1::2], slots[0::2]
-                path = queue.folder / f"pool_handoff_{uuid.uuid4().hex[:8]}.pkl"
-                results_io.write_checkpoint(path, {"signature": signature, "lanes": [
-                    (ln.item, ln.steps, ln.core_s, ln.state) for ln in give]})
+                path = queue.folder / f"pool_handoff_{uuid.uuid4().hex[:8]}.npz"
+                write_lanes(path, give)
                 queue.hand_over({"kind": "resume", "file": str(path)})
                 if ckpt is not None:
                     write_ckpt()
                 if progress:
-                    print(f"[{label}] handed {len(give)} lanes over to a waiting worker ({path.name})", flush=True)
+                    log.info("[%s] handed %d lanes over to a waiting worker (%s)", label, len(give), path.name)
             if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s and slots:
                 if carry is not None:
                     to_host(carry)
@@ -473,17 +481,17 @@ def run_pool(config: T.TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, pr
     return written
 
 
-def pool_worker(queue_folder: str, config: T.TaskConfig, flat_config=None, batch: int = POOL_BATCH,
+def pool_worker(queue_folder: str, config: TaskConfig, flat_config=None, batch: int = POOL_BATCH,
                 progress: bool = True,
                 checkpoint_every_s: float = 300.0, cache_dir: str | None = None) -> list[str]:
-    """A worker process of `imrl_jax.runtime.map_on_cores`: `run_pool` on the shared queue, with a checkpoint file
+    """A worker process of `imrl_jax.runtime.cores.map_on_cores`: `run_pool` on the shared queue, with a checkpoint file
     of its own in the queue's folder. `cache_dir`: a JAX compilation cache the workers share (same shapes, one
     compile)."""
     if cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     name = f"pool_{os.getpid()}_{uuid.uuid4().hex[:6]}"
-    return run_pool(config, WorkQueue(queue_folder), batch, progress, Path(queue_folder) / f"{name}.pkl",
+    return run_pool(config, WorkQueue(queue_folder), batch, progress, Path(queue_folder) / f"{name}.npz",
                     checkpoint_every_s, flat_config, label=name)
 
 
@@ -491,8 +499,8 @@ def resume_items(folder: str | Path) -> tuple[list[dict], set[tuple[str, int]]]:
     """The pool checkpoints an interrupted run left in `folder`, as queue items, and the lanes (label, index) they
     hold (read from the checkpoints themselves: written atomically, they are what a worker will resume)."""
     items, held = [], set()
-    for path in sorted(Path(folder).glob("pool_*.pkl")):
-        ck = results_io.read_checkpoint(path)
+    for path in sorted(Path(folder).glob("pool_*.npz")):
+        ck, _ = files.read_checkpoint(path, None)
         items.append({"kind": "resume", "file": str(path)})
-        held |= {(item["label"], int(item["index"])) for item, *_ in ck["lanes"]}
+        held |= {(e["item"]["label"], int(e["item"]["index"])) for e in ck["lanes"]}
     return items, held

@@ -3,17 +3,18 @@
 Each measurement runs `--steps` environment steps as one jitted `lax.scan` over a vmapped step (the way the agents
 use it), after a compile-and-warm-up call; it prints wall-clock arm-steps/s and, because the shared machine is
 loaded by other jobs, also arm-steps per CPU-second of this process. Anchor: the original Java simulator runs
-about 400–550 steps/s on one thread (OCTOPUS.md §7); target at 400 arms: ≥ 5 000 arm-steps/s in float32.
+about 400–550 steps/s on one thread (docs/octopus.md); target at 400 arms: ≥ 5 000 arm-steps/s in float32.
 
 `--devices N` splits the batch over N XLA host devices (one thread each; set before JAX starts).
 `--profile` also times one batched force evaluation with and without the repulsion term.
 
-Usage: .venv/bin/python experiments/bench_octopus.py [--quick] [--sizes 1 64 400 4096] [--devices 2]
+Usage: .venv/bin/python experiments/bench/bench_octopus.py [--quick] [--sizes 1 64 400 4096] [--devices 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import time
@@ -135,6 +136,7 @@ def profile(env, b=400, n=50):
 
 
 def main():
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = ARGS
     sizes = [1, 64] if args.quick else args.sizes
     print(f"jax {jax.__version__}, devices {jax.devices()}, load average {os.getloadavg()[0]:.1f} "

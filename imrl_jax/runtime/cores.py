@@ -1,4 +1,4 @@
-"""Process-level settings of the JAX CPU runtime.
+"""Process-level settings of the JAX CPU runtime: one single-threaded XLA process per core.
 
 `single_threaded_xla()` makes XLA's CPU backend run each computation on one thread. XLA splits larger loops across
 its intra-op threads ("outer_dimension_partitions" in the compiled HLO); for IFIGE's loop of small
@@ -10,12 +10,13 @@ default pool, 28 000–30 800 with one thread; two graphs in two Python threads 
 graph at a time (`bench_graph.py --single-thread`).
 
 `map_on_cores(fn, calls)` runs calls side by side in fresh processes, each pinned to a core of its own and so with
-one XLA thread: how the experiments use a multi-core CPU (`run_development(processes=)`, the figure scripts'
+one XLA thread: how the experiments use a multi-core CPU (`development.develop(processes=)`, the figure scripts'
 `--processes`).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Sequence
 
@@ -50,11 +51,13 @@ def cpu_cores() -> list[int]:
     return list(range(os.cpu_count() or 1))
 
 
-def _pinned_worker(core: int, fn, args: tuple, kwargs: dict, conn) -> None:
+def _pinned_worker(core: int, fn, args: tuple, kwargs: dict, conn, log_level: int = logging.WARNING) -> None:
     # Pinned before JAX creates its backend, so XLA sizes its pools to one CPU (as single_threaded_xla) and the
     # process stays on its own core.
     import traceback
 
+    # The parent's progress lines (`logging` at INFO) show for the workers too, where the parent shows them.
+    logging.basicConfig(level=log_level, format="%(message)s")
     try:
         os.sched_setaffinity(0, {core})
         import jax
@@ -99,7 +102,8 @@ def map_on_cores(fn, calls: Sequence[tuple[tuple, dict]], cores: Sequence[int] |
     def start(i: int, core: int) -> None:
         args, kwargs = calls[i]
         parent, child = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_pinned_worker, args=(core, fn, tuple(args), dict(kwargs), child), daemon=True)
+        p = ctx.Process(target=_pinned_worker, daemon=True,
+                        args=(core, fn, tuple(args), dict(kwargs), child, logging.getLogger().getEffectiveLevel()))
         p.start()
         child.close()
         running[parent] = (i, core, p)
@@ -130,3 +134,13 @@ def map_on_cores(fn, calls: Sequence[tuple[tuple, dict]], cores: Sequence[int] |
             if p.is_alive():
                 p.terminate()
             p.join()
+
+
+def processes_for(n_seeds: int) -> int:
+    """Processes for `n_seeds` seeds (`development.develop(processes=)`): on JAX's CPU backend one per core this
+    process may use, at most one per seed; on an accelerator 1 (all seeds in one vmapped batch there)."""
+    import jax
+
+    if jax.default_backend() != "cpu" or not hasattr(os, "sched_setaffinity"):
+        return 1
+    return max(1, min(n_seeds, len(cpu_cores())))

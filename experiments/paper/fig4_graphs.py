@@ -5,58 +5,31 @@ steps, loaded from results/development/ when it is there, else run), drawn for o
 by OGAHC cluster. `--source random` grows them instead from uniform random exploration (one continuing run from
 rest at the centre of valley 0). Nodes are embedded in 2-D with Isomap on graph shortest-path distances.
 
-    .venv/bin/python experiments/fig4_graphs.py [--seed 0] [--out results/fig4]
-    .venv/bin/python experiments/fig4_graphs.py --source agent --seeds 4 --dev-steps 60000
-    .venv/bin/python experiments/fig4_graphs.py --source random [--steps 20000 30000 50000]
+    .venv/bin/python experiments/paper/fig4_graphs.py [--seed 0] [--out results/fig4]
+    .venv/bin/python experiments/paper/fig4_graphs.py --source agent --seeds 4 --dev-steps 60000
+    .venv/bin/python experiments/paper/fig4_graphs.py --source random [--steps 20000 30000 50000]
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
-import sys
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-
-from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
-from imrl_jax.envs.scaling import scale, unscale  # noqa: E402
-from imrl_jax.graph.ifige import IFIGE  # noqa: E402
-
-
-def random_exploration(n_steps: int, seed: int, n_valleys: int = 2):
-    """Uniform random actions from rest at valley 0's centre; returns scaled (states, actions, next_states)."""
-    env = MultiValley(n_valleys)
-    params = env.default_params
-    key = jax.random.PRNGKey(seed)
-    k_reset, k_act = jax.random.split(key)
-    obs, state = env.reset(k_reset, params)
-    actions = jax.random.randint(k_act, (n_steps,), 0, env.n_actions)
-
-    def step(state, a):
-        obs, state, *_ = env.step(None, state, a, params)
-        return state, obs
-
-    _, next_obs = jax.jit(lambda s, a: jax.lax.scan(step, s, a))(state, actions)
-    all_obs = jnp.concatenate([obs[None], next_obs])
-    scaled = np.asarray(scale(all_obs, env.bounds), dtype=np.float32)
-    return scaled[:-1], np.asarray(actions, np.int32), scaled[1:], env
-
-
-def node_valleys(env: MultiValley, nodes_scaled: np.ndarray) -> np.ndarray:
-    """Valley index of each node's position (nodes in scaled units)."""
-    raw = np.asarray(unscale(nodes_scaled, env.bounds))
-    return np.asarray(env.valley_index(raw[:, :2]))
+from imrl_jax.analysis.exploration import node_valleys, random_exploration
+from imrl_jax.graph.ifige import IFIGE
 
 
 def from_agent(args) -> None:
     """Fig. 4 from the developmental agent's graphs (kept at 20 000, 30 000 and 50 000 steps)."""
-    from imrl_jax.agents.development import DevelopmentConfig, processes_for, run_or_load
+    from imrl_jax.agents.development import DevelopmentConfig
     from imrl_jax.analysis.figures import plot_agent_graphs
+    from imrl_jax.runtime.cores import processes_for
+    from imrl_jax.runtime.development import run_or_load
 
     if not 0 <= args.seed < args.seeds:
         raise SystemExit(f"--seed {args.seed} is not among the {args.seeds} seeds of the run")
@@ -73,6 +46,7 @@ def from_agent(args) -> None:
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, nargs="+", default=[20_000, 30_000, 50_000])
     ap.add_argument("--seed", type=int, default=0)
@@ -104,7 +78,7 @@ def main(argv=None):
     fig, axes = plt.subplots(1, len(steps), figsize=(5 * len(steps), 5))
     axes = np.atleast_1d(axes)
     done = 0
-    for ax, n in zip(axes, steps, strict=True):
+    for ax, n in tqdm(list(zip(axes, steps, strict=True)), desc="graph steps", unit="graph"):
         t0 = time.perf_counter()
         graph.update(s[done:n], a[done:n], sn[done:n])
         done = n
@@ -112,7 +86,8 @@ def main(argv=None):
         labels = node_valleys(env, tg.nodes)
         plot_transition_graph(tg, labels, ax=ax, label_name="valley")
         ax.set_title(f"{n} steps: {tg.n_nodes} nodes")
-        print(f"{n:>7} steps: {tg.n_nodes} nodes, {int(tg.counts.nnz)} edges ({time.perf_counter() - t0:.1f} s)")
+        tqdm.write(f"{n:>7} steps: {tg.n_nodes} nodes, {int(tg.counts.nnz)} edges "
+                   f"({time.perf_counter() - t0:.1f} s)")
     fig.tight_layout()
     path = os.path.join(args.out, f"fig4_graphs_seed{args.seed}.png")
     fig.savefig(path, dpi=100)

@@ -1,23 +1,23 @@
 """Where a step of the task-phase skill agent goes (issue TASKS, Figure 7's speed): prints its figures.
 
-    .venv/bin/python experiments/bench_tasks.py [--snapshot PATH] [--lanes 1 3 10 20] [--steps 20000] [--shortcuts]
-        [--option-slots 15]
+    .venv/bin/python experiments/bench/bench_tasks.py [--snapshot PATH] [--lanes 1 3 10 20] [--steps 20000]
+        [--shortcuts] [--option-slots 15]
 
-Run it pinned to one core (`taskset -c 0 ...`), as Figure 7's processes run. With the settings of the last whole
-Figure 7 (discount 0.999 for every task-phase learner, a fresh start after a timeout; docs/tasks.md, sessions 9 to
-12) on the skills of a cached development snapshot (default: the first `snapshot_100000.npz` under --runs, else the
-synthetic snapshot of `fig7_tasks.py --bench`):
+Run it pinned to one core (`taskset -c 0 ...`), as Figure 7's processes run. With the settings of the whole
+Figure 7 in docs/tasks.md (discount 0.999 for every task-phase learner, a fresh start after a timeout) on the skills
+of a cached development snapshot (default: the first `snapshot_100000.npz` under --runs, else the synthetic
+snapshot of `fig7_tasks.py --bench`, `imrl_jax.analysis.fig7.synthetic_snapshot`):
 
 1. the whole chunk (`TaskAgent.run_chunk(..., donate=True)`, as `run_lanes` calls it; compile excluded) per step
    and per lane-step for each lane count;
 2. the parts of a step alone, for 10 lanes, each in a `lax.scan` of --steps steps on inputs drawn beforehand:
-   the nearest-node search over every node (and the session-12 form by index), the batch search of session 16 on
-   states near their anchors (its local branch on most steps), one skill value lookup, a lookup
+   the nearest-node search over every node on the frozen layout (and the older search by index, on the table),
+   the batch search on states near their anchors (its local branch on most steps), one skill value lookup, a lookup
    and an update, the skill's two lookups and its update (as a step runs them), the domain step with the scaled
-   observation, one top-level lookup; a block's uniform variates drawn as before session 19 and as the chunk draws
-   them now;
+   observation, one top-level lookup; a block's uniform variates, all drawn step-major and the head drawn
+   step-minor as the chunk draws them;
 3. with --shortcuts, two exact shortcuts of the nearest-node search, measured on the states of a real run
-   (docs/tasks.md, session 12): how often a lane (and every lane of the batch of 10) may skip the search because
+   (docs/tasks.md): how often a lane (and every lane of the batch of 10) may skip the search because
    s' is within a safe radius of the last nearest node; and what share of the nodes lie on a cluster boundary of
    the 4-D Delaunay triangulation (only those can decide the nearest cluster).
 """
@@ -25,6 +25,7 @@ synthetic snapshot of `fig7_tasks.py --bench`):
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 from pathlib import Path
 
@@ -32,11 +33,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imrl_jax.agents import tasks as T
+from imrl_jax.agents import skills as S
+from imrl_jax.agents.protocol import PhaseConfig
+from imrl_jax.agents.skill_agent import SkillAgent, TaskConfig
+from imrl_jax.analysis.fig7 import synthetic_snapshot
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, options
 from imrl_jax.learn.options import OptionConfig
 from imrl_jax.learn.qlearning import QLearningConfig
+from imrl_jax.runtime import variates as V
+from imrl_jax.runtime.lanes import chunk_for
 
 
 def parse():
@@ -55,25 +61,20 @@ def parse():
 
 def load_snapshot(args) -> tuple[dict, str]:
     if args.snapshot:
-        return T.read_snapshot(args.snapshot), args.snapshot
+        return S.read_snapshot(args.snapshot), args.snapshot
     for p in sorted(Path(args.runs).glob("*/snapshot_100000.npz")):
-        return T.read_snapshot(p), str(p)
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("fig7_tasks", Path(__file__).with_name("fig7_tasks.py"))
-    fig7 = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fig7)
-    return fig7.synthetic_snapshot(), "synthetic (400 nodes, 8 skills)"
+        return S.read_snapshot(p), str(p)
+    return synthetic_snapshot(), "synthetic (400 nodes, 8 skills)"
 
 
 def setup(snap: dict, lanes: int, steps: int, option_slots: int = 0):
-    cfg = T.TaskConfig(n_episodes=1_000_000, chunk_steps=steps, max_total_steps=steps, timeout_reset=True,
-                       qlearning=QLearningConfig(gamma=0.999), options=OptionConfig(gamma=0.999))
+    phase = PhaseConfig(n_episodes=1_000_000, chunk_steps=steps, max_total_steps=steps, timeout_reset=True)
+    cfg = TaskConfig(protocol=phase, qlearning=QLearningConfig(gamma=0.999), options=OptionConfig(gamma=0.999))
     n_dev = int(snap["option_w"].shape[0])
-    parts = [T.skills_from_snapshot(snap, i % n_dev, cfg) for i in range(lanes)]
-    cap = T.skills_capacity(parts)
-    skills = T.stack_skills(parts, capacity=cap._replace(options=max(cap.options, option_slots)))
-    agent = T.TaskAgent(cfg, int(skills.option_w.shape[1]))
+    parts = [S.skills_from_snapshot(snap, i % n_dev, cfg) for i in range(lanes)]
+    cap = S.skills_capacity(parts)
+    skills = S.stack_skills(parts, capacity=cap._replace(options=max(cap.options, option_slots)))
+    agent = SkillAgent(cfg, int(skills.option_w.shape[1]))
     st = jax.vmap(agent.init)(jax.random.split(jax.random.PRNGKey(0), lanes), skills)
     return agent, skills, st
 
@@ -94,10 +95,10 @@ def whole_chunk(snap, args) -> None:
         agent, skills, st = setup(snap, lanes, args.steps, args.option_slots)
         st = jax.tree.map(jnp.copy, st)  # a buffer per leaf: the chunks donate their input, as in run_lanes
         for _ in range(args.warmup_chunks):  # past the first episodes, where every lane chooses often
-            st = agent.run_chunk(st, skills, donate=True)
+            st = chunk_for(agent)(st, skills, donate=True)
         jax.block_until_ready(st)
         t = time.perf_counter()
-        jax.block_until_ready(agent.run_chunk(st, skills, donate=True))
+        jax.block_until_ready(chunk_for(agent)(st, skills, donate=True))
         dt = (time.perf_counter() - t) / args.steps
         print(f"   {lanes:3d} lanes: {dt * 1e6:7.2f} us per step, {lanes / dt:9.0f} lane-steps/s", flush=True)
 
@@ -146,7 +147,7 @@ def parts(snap, args) -> None:
          lambda c, x: (c, jax.vmap(options.nearest_cluster_frozen)(skills.nodes, x[0]))),
         (f"batch search near the anchors ({float(jnp.mean(jnp.all(inside, 1))):.0%} of steps local)", None,
          lambda c, x: (c, agent.search_batch(skills.nodes, x[4], x[5])[0])),
-        ("nearest-node search, by index (session 12)", None,
+        ("nearest-node search, by index (the table)", None,
          lambda c, x: (c, jax.vmap(options.nearest_cluster)(skills.table, x[0]))),
         ("skill value lookup", None, lambda c, x: (c, lookup(oc, st.option_w, x[0], x[1]))),
         ("skill lookup + update", st.option_w, lookup_update),
@@ -160,13 +161,13 @@ def parts(snap, args) -> None:
         f = jax.jit(lambda c, xs, body=body: jax.lax.scan(body, c, xs))
         dt = best_of(lambda f=f, carry=carry: f(carry, xs)) / steps
         print(f"   {name:44s} {dt * 1e6:6.2f} us per step", flush=True)
-    # A block's variates: every one drawn step-major, as before session 19, and the head the chunk draws now,
-    # step-minor and moved to the loop's order (`tasks.scan_in_blocks`), per step of the block.
-    block, n, head = T.variate_block(steps), agent.n_uniforms, 2 + agent.env.n_actions + 1
+    # A block's variates: every one drawn step-major, and the head the chunk draws, step-minor (which XLA's CPU
+    # code vectorises) and moved to the loop's order (`tasks.scan_in_blocks`), per step of the block.
+    block, n, head = V.variate_block(steps), agent.n_uniforms, 2 + agent.env.n_actions + 1
     counts = (jnp.arange(block, dtype=jnp.uint32)[None, :] * n + jnp.arange(head, dtype=jnp.uint32)[:, None])
     draws = [(f"variates: all {n} drawn step-major", jax.jit(jax.vmap(lambda k: jax.random.uniform(k, (block, n))))),
              (f"variates: the first {head} step-minor (the chunk)",
-              jax.jit(lambda ks: jnp.moveaxis(jax.vmap(T.uniform_at, in_axes=(0, None))(ks, counts), 2, 0)))]
+              jax.jit(lambda ks: jnp.moveaxis(jax.vmap(V.uniform_at, in_axes=(0, None))(ks, counts), 2, 0)))]
     for name, f in draws:
         dt = best_of(lambda f=f: f(st.key)) / block
         print(f"   {name:44s} {dt * 1e6:6.2f} us per step", flush=True)
@@ -178,7 +179,7 @@ def shortcuts(snap, args) -> None:
     lanes, steps = 10, args.steps
     agent, skills, st = setup(snap, lanes, steps)
     for _ in range(args.warmup_chunks):
-        st = agent.run_chunk(st, skills)
+        st = chunk_for(agent)(st, skills)
     us = jax.random.uniform(jax.random.PRNGKey(2), (steps, lanes, agent.n_uniforms))
 
     def body(st, u):
@@ -213,6 +214,7 @@ def shortcuts(snap, args) -> None:
 
 
 def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = parse()
     snap, name = load_snapshot(args)
     print(f"skills of {name}; {jax.devices()[0].platform}, {args.steps} steps per timed call")

@@ -5,7 +5,7 @@ counts after 50 000 and 150 000 steps (ζ = 0.3); two graphs updated side by sid
 development agent runs its per-seed graphs); the vmapped throughput over several seeds; FIGE on 50 000
 transitions with 300 nodes and 30 iterations.
 
-    .venv/bin/python experiments/bench_graph.py [--quick] [--single-thread]
+    .venv/bin/python experiments/bench/bench_graph.py [--quick] [--single-thread]
 
 `--single-thread` creates JAX's CPU backend with one intra-op thread (`imrl_jax.runtime.single_threaded_xla`):
 about twice as fast for one graph on this 2-core CPU, slower for two graphs side by side.
@@ -14,21 +14,17 @@ about twice as fast for one graph on this 2-core CPU, slower for two graphs side
 from __future__ import annotations
 
 import argparse
+import logging
 import os
-import sys
 import time
 
 import jax
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from fig4_graphs import random_exploration  # noqa: E402
-
-from imrl_jax.graph.fige import fige  # noqa: E402
-from imrl_jax.graph.ifige import IFIGE, ifige_update_batch, init_state  # noqa: E402
-from imrl_jax.runtime import single_threaded_xla  # noqa: E402
+from imrl_jax.analysis.exploration import random_exploration
+from imrl_jax.graph.fige import fige
+from imrl_jax.graph.ifige import IFIGE, ifige_update_batch, init_state
+from imrl_jax.runtime import single_threaded_xla
 
 
 def throughput_at(data, target: int, zeta: float, n_timed: int, n_grow: int):
@@ -57,6 +53,7 @@ def throughput_at(data, target: int, zeta: float, n_timed: int, n_grow: int):
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     ap.add_argument("--seed", type=int, default=0)

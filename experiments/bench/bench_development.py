@@ -1,10 +1,10 @@
 """Benchmark the developmental period: agent steps/s of the jitted chunks (aggregated over seeds), the host-side
 graph work (IFIGE per chunk, OGAHC per discovery) and the compile time, for each motivation.
 
-    python experiments/bench_development.py                         # 10 seeds x 30 000 steps, both motivations
-    python experiments/bench_development.py --seeds 10 100 --steps 20000 --motivations novelty
-    python experiments/bench_development.py --single-thread     # one XLA intra-op thread (imrl_jax.runtime)
-    python experiments/bench_development.py --processes 2       # seeds split over 2 single-threaded processes
+    python experiments/bench/bench_development.py                   # 10 seeds x 30 000 steps, both motivations
+    python experiments/bench/bench_development.py --seeds 10 100 --steps 20000 --motivations novelty
+    python experiments/bench/bench_development.py --single-thread   # one XLA intra-op thread (imrl_jax.runtime)
+    python experiments/bench/bench_development.py --processes 2     # seeds split over 2 single-threaded processes
 
 Prints one line per (motivation, seeds): steps/s of the chunks (first chunk excluded: it compiles), IFIGE and
 OGAHC seconds and transitions/s, and the whole wall time. With --processes P the seeds run in P processes side by
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import os
 
 import jax
@@ -26,6 +27,7 @@ from imrl_jax.runtime import single_threaded_xla
 
 
 def main(argv=None):
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[10], help="numbers of seeds to time")
     ap.add_argument("--steps", type=int, default=30_000, help="developmental steps per run (multiple of 5 000)")

@@ -17,12 +17,13 @@ Random-action rollouts in the developmental mode at 1, 100, 10 000 and 100 000 p
 Every timed function returns a reduction of the final state and is blocked on, so XLA cannot drop the
 dynamics. Rates are env-steps per second of wall-clock time (best of `--repeats`); a second table gives them
 per second of process CPU time, which is less distorted when other jobs load the machine (for `2 devices` it
-sums both cores). Run: `python experiments/bench_env.py [--quick] [--sizes 1 100 ...]`.
+sums both cores). Run: `python experiments/bench/bench_env.py [--quick] [--sizes 1 100 ...]`.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import time
 
@@ -37,6 +38,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from imrl_jax.envs.gym import MultiValleyGym  # noqa: E402
 from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
@@ -198,6 +200,7 @@ def print_table(title: str, results: dict, gym_rate: float) -> None:
 
 
 def main(argv=None) -> dict:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short rollouts, small sizes (a smoke run)")
     ap.add_argument("--sizes", type=int, nargs="*", default=None, help="numbers of parallel environments")
@@ -218,7 +221,7 @@ def main(argv=None) -> dict:
     gym_steps = 500 if args.quick else 3000
     gym_wall, gym_cpu = best_time(make_gym_loop(gym_steps), 1)
     wall_rates, cpu_rates = {}, {}
-    for n in sizes:
+    for n in tqdm(sizes, desc="sizes", unit="size"):
         steps = int(min(max_steps, max(20, total_steps // n)))
         actions_np = np.random.default_rng(1).integers(0, 4, size=(steps, n)).astype(np.int32)
         actions = jnp.asarray(actions_np)
@@ -241,7 +244,6 @@ def main(argv=None) -> dict:
             w, c = best_time(fn, args.repeats)
             k = np_steps if name == "numpy" else steps
             wall_rates[n][1][name], cpu_rates[n][1][name] = n * k / w, n * k / c
-        print(f"  done N = {n}", flush=True)
     print_table("wall clock", wall_rates, gym_steps / gym_wall)
     print_table("process CPU time", cpu_rates, gym_steps / gym_cpu)
     return {"wall": wall_rates, "cpu": cpu_rates, "gym_wall": gym_steps / gym_wall}
