@@ -11,7 +11,8 @@ import pytest
 from imrl_jax.envs.multivalley import EnvState, MultiValley
 
 # ---------------------------------------------------------------------------------------------- reference
-# Plain-Python scalar version of the spec (float64), independent of the package's code.
+# Plain-Python scalar version of the dynamics as docs/multivalley.md states them (float64), independent of the
+# package's code.
 THRUST, GRAVITY, VMAX, HALF, GOAL = 0.001, 0.004, 0.07, 2 * math.pi / 15, 0.03
 DIRECTIONS = {0: (-1, 1), 1: (1, 1), 2: (-1, -1), 3: (1, -1)}  # NW, NE, SW, SE as (dvx, dvy) signs
 

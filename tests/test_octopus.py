@@ -1,4 +1,4 @@
-"""Tests of the octopus arm (spec OCTOPUS.md): check values, hit tests, action mapping, an independent numpy force
+"""Tests of the octopus arm (docs/octopus.md): check values, hit tests, action mapping, an independent numpy force
 reference, area conservation, finiteness, jit/vmap agreement and the gymnasium adapter."""
 
 import math
@@ -13,7 +13,7 @@ from imrl_jax.envs.octopus import EnvState, OctopusArm
 
 KEY = jax.random.PRNGKey(0)
 
-# OCTOPUS.md §6: one step from reset, the same (dorsal, transversal, ventral) in all compartments.
+# docs/octopus.md: one step from reset, the same (dorsal, transversal, ventral) in all compartments.
 CHECK = {
     (0, 0, 0): dict(
         theta=1.5707963268, u1=(1.0017144289, 0.9980570457, 3.311983e-3, -2.588136e-3),
@@ -103,7 +103,7 @@ def test_three_d_mapping_by_hand():
 
 # ----------------------------------------------------------------------------------------------- numpy reference
 def _ref_forces(U, L, VU, VL, act, m, rest_dor, rest_ven, rest_w, rest_area):
-    """Plain scalar-loop forces of OCTOPUS.md §2 on all nodes (U, L: (N+1, 2)); act (N, 3) [d, t, v]."""
+    """Plain scalar-loop forces of docs/octopus.md on all nodes (U, L: (N+1, 2)); act (N, 3) [d, t, v]."""
     n = U.shape[0] - 1
     FU, FL = np.zeros_like(U), np.zeros_like(L)
 
@@ -247,7 +247,7 @@ def test_area_stays_near_rest(batch_rollout):
 
 def test_vmap_and_jit_equal_single_steps(batch_rollout):
     """float32: the vmapped (batch-last) and the single-arm programs round differently, and the √|ΔP| of the
-    area law turns a float32 rounding of the area (~1e−7) into ~1e−3 of force near rest (OCTOPUS.md §3), hence
+    area law turns a float32 rounding of the area (~1e−7) into ~1e−3 of force near rest (docs/octopus.md), hence
     the loose tolerance on velocities; float64 agrees tightly."""
     env, params, keys, state, actions, (obs, *_) = batch_rollout
     for i in (0, 9, 15):

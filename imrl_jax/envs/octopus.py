@@ -1,4 +1,4 @@
-"""The octopus arm domain (paper §4.2.1; the simulator as specified in spec OCTOPUS.md).
+"""The octopus arm domain (paper §4.2.1; the simulator as specified in docs/octopus.md).
 
 A 2-D hydrostatic arm of N compartments (default 12) in water: a chain of node pairs (upper U_j, lower L_j),
 j = 0..N, held together by dorsal, ventral and transversal muscles, a constant-area (pressure) law per compartment,
@@ -7,7 +7,7 @@ environment step holds the activations for 25 classic-RK4 sub-steps of h = 0.2 (
 
 Pure, jittable and vmappable: `reset(key, params)` and `step(key, state, action, params)`, no auto-reset. Units are
 the simulator's dimensionless ones (rest compartments are unit squares). Observations are the raw 98-vector
-`[θ, ω, U_1..U_N as (x, y, vx, vy), L_1..L_N as (x, y, vx, vy)]` (OCTOPUS.md §1); the agent scales it to [0, 1]
+`[θ, ω, U_1..U_N as (x, y, vx, vy), L_1..L_N as (x, y, vx, vy)]` (docs/octopus.md); the agent scales it to [0, 1]
 with `env.bounds`.
 
 Precision: arrays follow JAX's default float type, float32 normally and float64 under `jax_enable_x64`.
@@ -29,13 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-# Node masses m_0..m_12 of the original's default 12-compartment arm (OCTOPUS.md §1; not monotone, kept as is).
+# Node masses m_0..m_12 of the original's default 12-compartment arm (docs/octopus.md; not monotone, kept as is).
 MASSES_12 = (
     1.0, 0.9900990099, 0.9803921569, 0.9708737864, 0.9615384615, 0.9523809524, 0.8433962264,
     0.8345794393, 0.8259259259, 0.8174311927, 0.7090909091, 0.7009009009, 0.7928571429,
 )  # fmt: skip
 
-# Targets A, B, C of the paper's Figure 8, chosen by the procedure of OCTOPUS.md §5 with this simulator
+# Targets A, B, C of the paper's Figure 8, chosen by the procedure of docs/octopus.md with this simulator
 # (experiments/octopus_targets.py; how, in docs/octopus.md). A: a constant 3-D action reaches it within 20 steps;
 # B: a constant action within 100 steps; C: no constant action within 100 steps, but a sequence does.
 TARGETS = {
@@ -64,12 +64,12 @@ class EnvState:
 
 @struct.dataclass
 class EnvParams:
-    """Every constant of the simulator (OCTOPUS.md §2, §3, §5) with the original's default."""
+    """Every constant of the simulator (docs/octopus.md) with the original's default."""
 
     masses: jax.Array = struct.field(default_factory=_default_masses)  # (N+1,) m_j of U_j and L_j
     gravity: float = 0.01  # §2: (0, −0.01 m) on every node ...
     surface_level: float = 5.0  # ... cancelled by (0, +0.01 m) strictly below y = 5
-    buoyancy: float = 0.08  # in the original's settings but unused by it (OCTOPUS.md §2); unused here too
+    buoyancy: float = 0.08  # in the original's settings but unused by it (docs/octopus.md); unused here too
     c_act: float = 0.1  # §2 muscle constants: active,
     c_pas: float = 0.05  # passive,
     c_damp: float = -0.3  # damping
@@ -150,7 +150,7 @@ class OctopusArm:
     """The octopus arm with `n_compartments` compartments and an `action_dim`-D action.
 
     `action_dim = 3` is the paper's interface (a1, a2, a3) ∈ [−1, 1]³ (elongate/contract, bend the first half,
-    bend the second half) with the mapping of OCTOPUS.md §4; `action_dim = 3 N` is the full muscle vector,
+    bend the second half) with the mapping of docs/octopus.md; `action_dim = 3 N` is the full muscle vector,
     per compartment from the base [dorsal, transversal, ventral] ∈ [0, 1]. Actions are clamped to their box.
     A NaN action cannot raise inside `jit`: its NaN entries are replaced by 0 and `info["invalid_action"]` is
     set; the gymnasium adapter raises a `ValueError` instead.
@@ -167,8 +167,8 @@ class OctopusArm:
         self.n_compartments = n
         self.action_dim = int(action_dim)
         self.obs_dim = 2 + 8 * n
-        self.n_first_half = n // 2  # compartments 0..n//2−1 follow a2, the rest a3 (OCTOPUS.md §4)
-        # Rest geometry: a straight strip U_j = (j, 1), L_j = (j, 0) (OCTOPUS.md §1).
+        self.n_first_half = n // 2  # compartments 0..n//2−1 follow a2, the rest a3 (docs/octopus.md)
+        # Rest geometry: a straight strip U_j = (j, 1), L_j = (j, 0) (docs/octopus.md).
         j = np.arange(n + 1, dtype=np.float64)
         self.rest_upper = np.stack([j, np.ones_like(j)], axis=-1)  # (N+1, 2)
         self.rest_lower = np.stack([j, np.zeros_like(j)], axis=-1)
@@ -285,7 +285,7 @@ class OctopusArm:
         return EnvState(theta=y[0], omega=y[1], pos=blocks[..., :2], vel=blocks[..., 2:], time=time)
 
     def base_nodes(self, theta, omega):
-        """Base pair from θ, ω (OCTOPUS.md §1): (x, y, vx, vy) of U_0, each shaped like θ; L_0 is the mirror
+        """Base pair from θ, ω (docs/octopus.md): (x, y, vx, vy) of U_0, each shaped like θ; L_0 is the mirror
         image through c (position) and the negative (velocity)."""
         cx, cy = self.base_centre
         ct, st = jnp.cos(theta), jnp.sin(theta)
@@ -396,7 +396,7 @@ class OctopusArm:
         flx, fly = flx + rx[n + 1 :], fly + ry[n + 1 :]
 
         # Base: dω/dt = atan2((F(U_0) − F(L_0))·τ̂, r0) / m_0, τ̂ = unit(R90(U_0 − c)). Not a torque law; the
-        # original's rule, kept exactly (OCTOPUS.md §2).
+        # original's rule, kept exactly (docs/octopus.md).
         tx, ty, _ = _unit2(-(u0y - cy), u0x - cx)
         alpha = jnp.arctan2((fux[0] - flx[0]) * tx + (fuy[0] - fly[0]) * ty, self.base_radius) / mass[0]
         m1 = mass[1:]
@@ -514,7 +514,7 @@ class OctopusArm:
         self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
         """One environment step (25 RK4 sub-steps): returns (obs, state, reward, terminated, truncated, info);
-        never resets. The target is tested once, after integration (OCTOPUS.md §5)."""
+        never resets. The target is tested once, after integration (docs/octopus.md)."""
         del key  # the dynamics are deterministic
         # one arm (vmap for many): `pack` would flatten a batch of arms into one wrong integrator vector
         chex.assert_shape([state.pos, state.vel], (2, self.n_compartments, 2))

@@ -42,7 +42,7 @@ READINGS = ("wilson", "count", "node_mean")
 PAPER_PSI = {"random_walk": -0.075, "mean_shortest_path": 3.0}
 DEFAULT_PSI = dict(PAPER_PSI)
 DEFAULT_ZETA = 0.3  # §4.1.2: IFIGE split distance ζ = 0.3, reused as the relaxation threshold [D]
-DEFAULT_MIN_CLUSTER_SIZE = 40  # [D] the spec says 20; 40 was more robust (docs/ogahc.md study)
+DEFAULT_MIN_CLUSTER_SIZE = 40  # [D] 40 rather than the first reading's 20: more robust (docs/ogahc.md study)
 DEFAULT_Z = 3.0  # [D] docs/ogahc.md: Wilson bound with z = 3
 # [D] skill rule (docs/ogahc.md): accumulated pooled exemplar transitions between two established clusters must be
 # >= DEFAULT_MIN_SKILL_COUNT and >= DEFAULT_SKILL_RATIO x the strongest connection of either cluster. The paper's
