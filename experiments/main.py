@@ -24,6 +24,7 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from imrl_jax import files  # noqa: E402
 from imrl_jax.agents.development import DevelopmentConfig, chunk_rate  # noqa: E402
 from imrl_jax.analysis import figures  # noqa: E402
 from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
@@ -41,19 +42,28 @@ def main(argv=None):
     ap.add_argument("--processes", type=int, default=None,
                     help="split the seeds over this many processes (default: one per CPU core)")
     args = ap.parse_args(argv)
+    if args.seeds < 1 or args.steps < 1 or (args.processes is not None and args.processes < 1):
+        ap.error(f"--seeds, --steps and --processes must be >= 1, got {args.seeds}, {args.steps}, {args.processes}")
+    steps = args.steps
+    try:
+        cfg = DevelopmentConfig(
+            total_steps=steps,
+            motivation=args.motivation,
+            snapshot_steps=tuple(s for s in (10_000, 30_000, 50_000, steps) if s <= steps),
+            graph_steps=tuple(sorted({s for s in (20_000, steps // 2, steps) if 0 < s <= steps and s % 5_000 == 0})),
+        )
+    except (TypeError, ValueError) as e:
+        ap.error(f"--steps: {e}")
     out = Path(args.out)
+    try:  # before any work: a file in its place or a folder that cannot be written stops here
+        files.check_writable(out)
+    except files.FileFormatError as e:
+        raise SystemExit(str(e)) from None
     out.mkdir(parents=True, exist_ok=True)
 
     env = MultiValley()
     plt.imsave(out / "domain.png", env.render(size=(5, 5)))
 
-    steps = args.steps
-    cfg = DevelopmentConfig(
-        total_steps=steps,
-        motivation=args.motivation,
-        snapshot_steps=tuple(s for s in (10_000, 30_000, 50_000, steps) if s <= steps),
-        graph_steps=tuple(sorted({s for s in (20_000, steps // 2, steps) if 0 < s <= steps and s % 5_000 == 0})),
-    )
     print(f"developmental period: {args.seeds} seeds × {steps} steps, motivation {args.motivation}")
     processes = args.processes or processes_for(args.seeds)
     res = develop(cfg, seeds=range(args.seeds), out=out / "run", processes=processes)

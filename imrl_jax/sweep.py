@@ -11,9 +11,11 @@ configs:
     motivation = ["novelty", "prediction_error"]
     "ogahc.psi" = [-0.075, -0.05]
 
-Every config runs its seeds vmapped in one call and writes `<out>/<experiment>/<config-hash>/`. A config whose
-folder already holds its metrics file is skipped, so a sweep that was interrupted and started again loses nothing
-that had finished (files are written atomically: a killed run never leaves a file that looks finished).
+Every config runs its seeds vmapped in one call and writes `<out>/<experiment>/<config-hash>-s<first>-<last>x<n>/`
+(named by config and seeds; its run.json holds both). A config whose folder already holds its metrics file is
+skipped, so a sweep that was interrupted and started again loses nothing that had finished (files are written
+atomically: a killed run never leaves a file that looks finished); the same sweep with other seeds writes other
+folders. Every folder is checked before the first config runs: one that holds another run is refused.
 
 Progress goes to the module logger (`logging.getLogger("imrl_jax.sweep")`) at INFO level; a script shows it with
 e.g. `logging.basicConfig(level=logging.INFO, format="%(message)s")`.
@@ -54,7 +56,15 @@ def read_sweep(path: str | Path) -> dict[str, Any]:
     if not path.exists():
         raise FileNotFoundError(f"sweep file {path} does not exist")
     text = path.read_bytes()
-    spec = tomllib.loads(text.decode()) if path.suffix == ".toml" else json.loads(text)
+    try:
+        spec = tomllib.loads(text.decode()) if path.suffix == ".toml" else json.loads(text)
+    except UnicodeDecodeError as e:
+        raise ValueError(f"sweep file {path} is not UTF-8 text: {e}") from None
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:  # their messages give the line and column
+        kind = "TOML" if path.suffix == ".toml" else "JSON"
+        raise ValueError(f"sweep file {path} is not valid {kind}: {e}") from None
+    if not isinstance(spec, dict):
+        raise ValueError(f"sweep file {path} must hold a table of keys, got {type(spec).__name__}")
     unknown = sorted(set(spec) - SWEEP_KEYS)
     if unknown:
         raise ValueError(f"unknown sweep key(s) {unknown}; valid keys: {sorted(SWEEP_KEYS)}")
@@ -95,6 +105,12 @@ def default_experiments(processes: int = 1) -> dict[str, tuple[Callable[[dict], 
     }
 
 
+def sweep_folder_name(config: Any, seeds: list[int]) -> str:
+    """A config's folder name in a sweep: its hash and its seeds (first, last, count), as
+    `runtime.development.run_or_load` names its cache; the folder's run.json tells seed lists of one name apart."""
+    return f"{config_hash(config)}-s{seeds[0]}-{seeds[-1]}x{len(seeds)}"
+
+
 def run_sweep(
     spec: dict[str, Any],
     out: str | Path,
@@ -112,18 +128,22 @@ def run_sweep(
         raise ValueError(f"unknown experiment {name!r}; known: {sorted(experiments)}")
     make_config, run = experiments[name]
     configs = [make_config(d) for d in expand(spec)]  # validate every config before running any
-    folders = []
-    for i, cfg in enumerate(configs):
-        folder = Path(out) / name / config_hash(cfg)
-        folders.append(folder)
-        if files.is_finished(folder):
+    seeds = [int(s) for s in spec["seeds"]]
+    files.check_writable(out)
+    # Every folder is checked before any config runs: one of another run (config or seeds) is refused.
+    folders = [Path(out) / name / sweep_folder_name(cfg, seeds) for cfg in configs]
+    finished = [files.check_identity(f, files.RunIdentity(name, cfg, seeds)) and files.is_finished(f)
+                for cfg, f in zip(configs, folders, strict=True)]
+    for i, (cfg, folder) in enumerate(zip(configs, folders, strict=True)):
+        if finished[i]:
             if progress:
                 log.info("[sweep] %d/%d %s: finished earlier, skipped", i + 1, len(configs), folder.name)
             continue
         if progress:
-            log.info("[sweep] %d/%d %s: running %d seeds", i + 1, len(configs), folder.name, len(spec["seeds"]))
+            log.info("[sweep] %d/%d %s: running %d seeds", i + 1, len(configs), folder.name, len(seeds))
+        files.claim(folder, files.RunIdentity(name, cfg, seeds))
         t0 = time.perf_counter()
-        run(cfg, spec["seeds"], out=folder)
+        run(cfg, seeds, out=folder)
         if progress:
             log.info("[sweep] %d/%d %s: done in %.1f s", i + 1, len(configs), folder.name, time.perf_counter() - t0)
     return folders

@@ -127,7 +127,7 @@ def test_bad_input_is_named():
         flat_config(env={"goal_speed": 0.03})
     with pytest.raises(ValueError, match="lambda"):
         flat_config(trace_lambda=1.2)
-    with pytest.raises(ValueError, match="min_value"):
+    with pytest.raises(ValueError, match="trace_min"):
         flat_config(trace_lambda=0.9, trace_min=0.0)
     with pytest.raises(ValueError, match="distinct"):
         run_flat(flat_config(n_episodes=1), seeds=[1, 1], progress=False)

@@ -122,7 +122,8 @@ def test_no_auto_reset_after_truncation():
     genv = MultiValleyGym(task=0)
     genv.params = genv.params.replace(max_steps_in_episode=3)
     genv.reset(seed=0)
-    flags = [genv.step(2)[3] for _ in range(5)]
+    with pytest.warns(UserWarning, match="without reset"):  # stepping on after the end: allowed, and said
+        flags = [genv.step(2)[3] for _ in range(5)]
     assert flags == [False, False, True, True, True]
     assert genv._state.time == 5
 

@@ -418,7 +418,7 @@ def test_concrete_bad_input_raises(env):
     s = make_state((0.1, 0.2), (0.0, 0.0))
     with pytest.raises(ValueError, match="action"):
         env.step(jax.random.PRNGKey(0), s, 4, env.default_params)
-    with pytest.raises(AssertionError):  # one action per car: a vector would turn the car into a batch of cars
+    with pytest.raises(ValueError, match="one action per car"):  # a vector would turn the car into a batch of cars
         env.step(jax.random.PRNGKey(0), s, jnp.array([0, 1]), env.default_params)
     for bad in (12, -2, True):
         with pytest.raises(ValueError, match="task"):

@@ -294,7 +294,7 @@ def test_a_running_skill_learns_with_its_own_discount():
         gamma_o = cfg.qlearning.gamma if g is None else g
         y = -1.0 + gamma_o * float(np.max(np.asarray(cmac.q_values(ocm, one.option_w, s2, o))))
         assert q_new[a] == pytest.approx(y, rel=1e-5)
-    with pytest.raises(ValueError, match="options.gamma"):
+    with pytest.raises(ValueError, match="OptionConfig.gamma"):
         replace(SMALL, options=replace(SMALL.options, gamma=1.5))
 
 
@@ -715,6 +715,6 @@ def test_controller_solves_every_task_faster_than_a_random_walk():
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     steps = np.asarray(jax.vmap(jax.vmap(lambda k, t: B.controller_steps(env, k, t, 0.01, 3_000),
                                          in_axes=(0, None)), in_axes=(None, 0))(keys, jnp.arange(env.n_tasks)))
-    # Uniform random actions change valley about once per 2 700 steps (ALGORITHMS.md §1).
+    # Uniform random actions change valley about once per 2 700–2 900 steps (docs/multivalley.md).
     assert np.all(steps < 1_000), steps
     assert np.all(steps > 10)

@@ -8,22 +8,22 @@ graph work (IFIGE per chunk, OGAHC per discovery) and the compile time, for each
 
 Prints one line per (motivation, seeds): steps/s of the chunks (first chunk excluded: it compiles), IFIGE and
 OGAHC seconds and transitions/s, and the whole wall time. With --processes P the seeds run in P processes side by
-side, one per core (`run_development(processes=P)`): chunk steps/s is the sum of the parts' rates, the IFIGE and
-OGAHC seconds those of the slowest part, IFIGE tr/s all transitions over that, and the total includes starting the
-processes.
+side, one per core (`runtime.development.develop(processes=P)`): chunk steps/s is the sum of the parts' rates, the
+IFIGE and OGAHC seconds those of the slowest part, IFIGE tr/s all transitions over that, and the total includes
+starting the processes.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 
 import jax
 
-from imrl_jax.agents.development import DevelopmentConfig, chunk_rate, run_development
+from imrl_jax.agents.development import DevelopmentConfig, chunk_rate
 from imrl_jax.runtime import single_threaded_xla
+from imrl_jax.runtime.development import develop
 
 
 def main(argv=None):
@@ -44,9 +44,8 @@ def main(argv=None):
     print(header)
     for m in args.motivations:
         for n in args.seeds:
-            cfg = DevelopmentConfig(total_steps=args.steps, motivation=m)
-            cfg = dataclasses.replace(cfg, snapshot_steps=(), graph_steps=())
-            res = run_development(cfg, range(n), progress=False, processes=args.processes)
+            cfg = DevelopmentConfig(total_steps=args.steps, motivation=m, snapshot_steps=(), graph_steps=())
+            res = develop(cfg, range(n), progress=False, processes=args.processes)
             t = res.timings
             rate = chunk_rate(res)
             print(f"{m:>17} {n:>5} {rate:>13,.0f} {t['compile_s']:>9.1f} {t['ifige_s']:>8.1f} "

@@ -53,6 +53,8 @@ def main(argv=None) -> Path:
     ap.add_argument("--n-valleys", type=int, default=2, help="valleys per axis (the paper: 2)")
     ap.add_argument("--out", type=Path, default=Path("results/fig3_domain/fig3_domain.png"))
     args = ap.parse_args(argv)
+    if args.n_valleys < 1:
+        ap.error(f"--n-valleys must be >= 1, got {args.n_valleys}")
     path = draw_domain(MultiValley(args.n_valleys), args.out)
     print(f"wrote {path}")
     return path

@@ -24,6 +24,16 @@ from imrl_jax.analysis.exploration import node_valleys, random_exploration
 from imrl_jax.graph.ifige import IFIGE
 
 
+def check_out(out: str) -> None:
+    """Stop at once where --out cannot be written (a file in its place, no permission), before any work."""
+    from imrl_jax import files
+
+    try:
+        files.check_writable(out)
+    except files.FileFormatError as e:
+        raise SystemExit(str(e)) from None
+
+
 def from_agent(args) -> None:
     """Fig. 4 from the developmental agent's graphs (kept at 20 000, 30 000 and 50 000 steps)."""
     from imrl_jax.agents.development import DevelopmentConfig
@@ -33,7 +43,11 @@ def from_agent(args) -> None:
 
     if not 0 <= args.seed < args.seeds:
         raise SystemExit(f"--seed {args.seed} is not among the {args.seeds} seeds of the run")
-    cfg = DevelopmentConfig(total_steps=args.dev_steps, motivation=args.motivation)
+    check_out(args.out)
+    try:
+        cfg = DevelopmentConfig.for_steps(args.dev_steps, motivation=args.motivation)
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"--dev-steps: {e}") from None
     res = run_or_load(cfg, range(args.seeds), root=args.runs,
                       processes=args.processes or processes_for(args.seeds))
     os.makedirs(args.out, exist_ok=True)
@@ -61,6 +75,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if any(s <= 0 for s in args.steps):
         ap.error("--steps must be positive")
+    if args.seed < 0 or args.seeds < 1 or args.dev_steps < 1 or (args.processes is not None and args.processes < 1):
+        ap.error(f"--seed must be >= 0 and --seeds, --dev-steps, --processes >= 1, got {args.seed}, {args.seeds}, "
+                 f"{args.dev_steps}, {args.processes}")
+    check_out(args.out)
     if args.source == "agent":
         return from_agent(args)
 

@@ -40,13 +40,19 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a DevelopmentConfig value (dotted, repeatable), e.g. --set options.init_value=0")
     args = ap.parse_args(argv)
-
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    try:
-        base = with_overrides(DevelopmentConfig(total_steps=args.steps), args.set)
+    if args.seeds < 1 or args.steps < 1 or (args.processes is not None and args.processes < 1):
+        ap.error(f"--seeds, --steps and --processes must be >= 1, got {args.seeds}, {args.steps}, {args.processes}")
+    try:  # the config's checks before any work
+        base = with_overrides(DevelopmentConfig.for_steps(args.steps), args.set)
     except (TypeError, ValueError) as e:
         ap.error(str(e))
+
+    out = Path(args.out)
+    try:  # before any work
+        files.check_writable(out)
+    except files.FileFormatError as e:
+        raise SystemExit(str(e)) from None
+    out.mkdir(parents=True, exist_ok=True)
     results = {}
     for m in tqdm(args.motivations, desc="development", unit="motivation"):
         cfg = dataclasses.replace(base, motivation=m)

@@ -27,7 +27,6 @@ run once. Writes --out/fig7_tasks.png and summary.json and prints the paper's st
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from pathlib import Path
@@ -40,11 +39,11 @@ from imrl_jax.agents import skills as S
 from imrl_jax.agents.baselines import estimate_optimal_steps
 from imrl_jax.agents.development import DevelopmentConfig
 from imrl_jax.agents.flat import FlatConfig
-from imrl_jax.agents.protocol import PhaseConfig, TaskResults, load_task_results
+from imrl_jax.agents.protocol import PhaseConfig, TaskResults, load_task_results, task_identity
 from imrl_jax.agents.skill_agent import TaskConfig
 from imrl_jax.analysis.fig7 import PAPER, episode_windows, smooth, synthetic_snapshot
 from imrl_jax.analysis.results import mean_sem
-from imrl_jax.config import to_dict, with_overrides
+from imrl_jax.config import with_overrides
 from imrl_jax.envs.multivalley import EnvParams
 from imrl_jax.runtime import lane_pool as LP
 from imrl_jax.runtime.cores import cpu_cores, map_on_cores, processes_for
@@ -55,37 +54,30 @@ MOTIVATIONS = ("novelty", "prediction_error")
 DEV_STEPS = (10_000, 30_000, 50_000, 100_000, 150_000)
 
 
-def _flat_keys(d, prefix=""):
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat_keys(v, prefix + k + "."))
-        else:
-            out[prefix + k] = v
-    return out
+def load_same_config(folder: Path, config, skills: str | None = None, seeds=None) -> TaskResults:
+    """Finished results from `folder`, refusing results of another config, of lanes that started from other skills
+    (`skills`: the skills digest of the snapshot, `agents.skills.skills_digest`) or of other seeds: they would mix
+    into the figure silently. The folder's files must agree with each other (`protocol.load_task_results`)."""
+    try:
+        return load_task_results(folder, config, skills=skills, seeds=seeds)
+    except files.FileFormatError as e:
+        raise SystemExit(str(e)) from None
 
 
-def load_same_config(folder: Path, config) -> TaskResults:
-    """Finished results from `folder`, refusing results of another config (they would mix into the figure
-    silently). The development snapshot a skill run started from is not part of its config: a new --dev-set needs
-    a new --out."""
-    stored = files.read_json(folder / files.CONFIG_FILE)["config"]
-    want = json.loads(json.dumps(to_dict(config), default=str))
-    if stored != want:
-        # A field added after the results were written counts as having had its default value then.
-        defaults = _flat_keys(json.loads(json.dumps(to_dict(type(config)()), default=str)))
-        a, b = {**defaults, **_flat_keys(stored)}, _flat_keys(want)
-        diff = sorted(k for k in set(a) | set(b) if a.get(k, "<missing>") != b.get(k, "<missing>"))
-    if stored != want and diff:
-        raise SystemExit(f"{folder} holds results of another config (differs in {', '.join(diff)}); "
-                         "choose another --out or delete that folder")
-    return load_task_results(folder)
+def claim(folder: Path, config, seeds, skills: str | None = None) -> bool:
+    """Make `folder` this setting's before any work (`files.claim`); another run's folder stops the script with the
+    reason. Returns True where the setting is finished there."""
+    try:
+        return files.claim(folder, task_identity(config, seeds, skills))
+    except files.FileFormatError as e:
+        raise SystemExit(str(e)) from None
 
 
-def cached(folder: Path, run, config):
+def cached(folder: Path, run, config, seeds):
     """The finished results in `folder` if they were made with `config` (`load_same_config`), else run and save."""
     if files.is_finished(folder):
-        return load_same_config(folder, config), True
+        return load_same_config(folder, config, seeds=seeds), True
+    claim(folder, config, seeds)
     res = run()
     res.save(folder)
     return res, False
@@ -140,7 +132,12 @@ def main(argv=None):
         if d < 5_000 or d % 5_000:
             raise SystemExit(f"--dev-steps must be multiples of 5 000 (the discovery period), got {d}")
     out = Path(args.out)
+    try:
+        files.check_writable(out)  # before any work
+    except files.FileFormatError as e:
+        raise SystemExit(str(e)) from None
     out.mkdir(parents=True, exist_ok=True)
+    files.clean_stray_tmp(out)
     seeds = list(range(args.seeds))
     env = EnvParams(max_steps_in_episode=args.max_episode_steps)
     t_all = time.perf_counter()
@@ -155,7 +152,7 @@ def main(argv=None):
         if set(dev_steps) <= set(default.snapshot_steps) and max(dev_steps) == default.total_steps:
             cfg = DevelopmentConfig(motivation=m)
         else:
-            cfg = DevelopmentConfig(motivation=m, total_steps=max(dev_steps), snapshot_steps=tuple(dev_steps))
+            cfg = DevelopmentConfig.for_steps(max(dev_steps), motivation=m, snapshot_steps=tuple(dev_steps))
         cfg = with_overrides(cfg, args.dev_set)
         res = run_or_load(cfg, seeds, root=args.runs,
                           processes=args.processes or processes_for(len(seeds)))
@@ -171,15 +168,20 @@ def main(argv=None):
     t0 = time.perf_counter()
     keys = [(m, d) for m in args.motivations for d in sorted(set(args.dev_steps))]
     labels = {k: f"{k[0]}_{k[1]}" for k in keys}
+    # Each setting's folder names the skills its lanes start from (their digest): results made from other skills
+    # (another --dev-set, other development runs) are refused, not reused.
+    digests = {k: S.skills_digest(snapshots[k], seeds, tcfg) for k in keys}
     todo = [k for k in keys if not files.is_finished(out / labels[k])]
     for k in keys:
         if k not in todo:
-            results[labels[k]] = load_same_config(out / labels[k], tcfg)
+            results[labels[k]] = load_same_config(out / labels[k], tcfg, digests[k], seeds)
+    for k in todo:  # every folder this run writes is checked before any setting runs
+        claim(out / labels[k], tcfg, seeds, digests[k])
     # A setting whose lanes start from the same skills as another's (e.g. both motivations at 10 000 steps when no
     # seed had an established skill by then) gives the same results: it is run once and copied.
     same_as, by_digest = {}, {}
     for k in todo:
-        d = S.skills_digest(snapshots[k], seeds, tcfg)
+        d = digests[k]
         if d in by_digest:
             same_as[k] = by_digest[d]
             print(f"{labels[k]}: same skills as {labels[by_digest[d]]}; its results are reused")
@@ -188,6 +190,11 @@ def main(argv=None):
     to_run = [k for k in todo if k not in same_as]
     groups = [to_run] if args.batch == "all" and to_run else [[k] for k in to_run]
     fcfg = with_overrides(FlatConfig(protocol=PhaseConfig(n_episodes=args.episodes, env=env)), args.flat_set)
+    if not args.no_flat:
+        if files.is_finished(out / "flat"):
+            load_same_config(out / "flat", fcfg, seeds=seeds)
+        else:
+            claim(out / "flat", fcfg, seeds)
     # Longest first, so that the queue of settings balances over the processes: short developmental periods give
     # the longest episodes, prediction error's longer than novelty's (docs/tasks.md); flat steps fastest.
     order = sorted(to_run, key=lambda k: (k[1], k[0] != "prediction_error"))
@@ -202,16 +209,17 @@ def main(argv=None):
         processes = args.processes or len(cpu_cores())
         timings["processes"] = processes
         run_pool_figure(tcfg, fcfg, [(labels[k], snapshots[k]) for k in order], seeds, out, processes,
-                        args.pool_batch, flat=not args.no_flat and not files.is_finished(out / "flat"))
+                        args.pool_batch, flat=not args.no_flat and not files.is_finished(out / "flat"),
+                        digests={labels[k]: digests[k] for k in order})
         for k in to_run:
-            results[labels[k]] = load_same_config(out / labels[k], tcfg)
+            results[labels[k]] = load_same_config(out / labels[k], tcfg, digests[k], seeds)
         groups = []
     elif parallel:
         # One setting per process, each pinned to a core of its own; the settings queue for the cores
         # (map_on_cores). The flat agent is one of them, and is read back below.
         map_on_cores(run_and_save, [(([item],), {}) for item in items], cores=cpu_cores()[:processes])
         for k in to_run:
-            results[labels[k]] = load_same_config(out / labels[k], tcfg)
+            results[labels[k]] = load_same_config(out / labels[k], tcfg, digests[k], seeds)
         groups = []
     for group in groups:
         names = [labels[k] for k in group]
@@ -219,19 +227,19 @@ def main(argv=None):
         runs = run_tasks_batch(tcfg, [(snapshots[k], seeds, seeds) for k in group], names,
                                  checkpoint=out / f"checkpoint_{'+'.join(names)}.npz")
         for k, r in zip(group, runs, strict=True):
-            r.save(out / labels[k])
+            r.save(out / labels[k], skills=digests[k])
             results[labels[k]] = r
     for k, src in same_as.items():
-        r = load_same_config(out / labels[src], tcfg)
+        r = load_same_config(out / labels[src], tcfg, digests[src], seeds)
         r.config, r.label = tcfg, labels[k]
-        r.save(out / labels[k])
+        r.save(out / labels[k], skills=digests[k])
         results[labels[k]] = r
     timings["skills_s"] = time.perf_counter() - t0
 
     if not args.no_flat:
         t0 = time.perf_counter()
         results["flat"], _ = cached(out / "flat", lambda: run_flat(fcfg, seeds, checkpoint=out / "checkpoint_flat.npz"),
-                                    fcfg)
+                                    fcfg, seeds)
         timings["flat_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -250,12 +258,15 @@ def main(argv=None):
                                                        if parallel else ")"))
 
 
-def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batch: int, flat: bool) -> None:
+def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batch: int, flat: bool,
+                    digests: dict[str, str] | None = None) -> None:
     """The task phase of `settings` [(label, snapshot)] (and the flat agent) through lane pools, one process per
     core, all sharing one queue of lanes (in the order of `settings`, flat first of all so that the other processes
     fill their batches meanwhile) and a compilation cache; each setting is collected into --out/<label>/ once its
     lanes are done. Lanes with fewer skills than valleys, and lanes without skills, batch apart, with capacities of
-    their own (`lane_pool.lane_group`). Lanes held by the pool checkpoints of an interrupted run go on from there."""
+    their own (`lane_pool.lane_group`). Lanes held by the pool checkpoints of an interrupted run go on from there.
+    digests: per setting, the skills digest of its snapshot (part of its folder's identity; each folder is claimed
+    before the queue is made)."""
     import shutil
     import tempfile
 
@@ -272,6 +283,9 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     n_valleys = tcfg.protocol.n_valleys
     cap = {g: S.skills_capacity(p, n_valleys) for g, p in parts_of_group.items()} or {"": S.Capacity(1, 1, 1, 2)}
     del parts_of_group  # every lane's skills: not to be held while the workers run
+    digests = digests or {}
+    for lab, _ in settings:
+        LP.claim_setting(tcfg, seeds, out / lab, digests.get(lab))
     resume, held = LP.resume_items(out)
     items = ([{"kind": "flat", "label": "flat", "seeds": seeds, "folder": str(out / "flat"),
                "checkpoint": str(out / "checkpoint_flat.npz")}] if flat else [])
@@ -294,7 +308,7 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
         LP.pool_worker(str(out), tcfg, fcfg, batch)
     for lab, _ in settings:
         if not files.is_finished(out / lab):
-            LP.collect(tcfg, lab, seeds, out / lab)
+            LP.collect(tcfg, lab, seeds, out / lab, skills=digests.get(lab))
     for name in (LP.WorkQueue.FILE, LP.WorkQueue.LOCK):  # the queue is empty once the workers are done
         (out / name).unlink(missing_ok=True)
 

@@ -41,11 +41,22 @@ from flax import struct
 from scipy.spatial import cKDTree
 
 from imrl_jax import files
-from imrl_jax.config import from_dict, to_dict
+from imrl_jax.agents.protocol import check_qlearning
+from imrl_jax.config import (
+    ConfigTypeError,
+    check_bool,
+    check_choice,
+    check_int,
+    check_ints,
+    check_range,
+    from_dict,
+    to_dict,
+)
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.graph.ifige import IFIGE, IFIGEConfig
-from imrl_jax.graph.ogahc import Partition, ogahc
+from imrl_jax.graph.ogahc import LINKAGES, Partition, ogahc
+from imrl_jax.graph.ogahc import _check_psi as check_psi
 from imrl_jax.graph.ogahc import skills as ogahc_skills
 from imrl_jax.learn import cmac, options, qlearning, traces
 from imrl_jax.learn.options import OptionConfig, SkillTable
@@ -79,6 +90,19 @@ class OGAHCConfig:
     min_cluster_size: int = 40  # [D] 40 rather than 20: more robust (docs/ogahc.md study)
     absorb_fragments: bool = True  # [D] skills see fragment nodes as part of the nearest established cluster
 
+    def __post_init__(self):
+        name = "OGAHCConfig"
+        check_choice(name, "linkage", self.linkage, LINKAGES)
+        check_range(name, "psi", self.psi, allow_none=True)
+        if self.psi is not None:
+            try:
+                check_psi(self.linkage, self.psi)
+            except ValueError as e:
+                raise ValueError(f"{name}.psi: {e}") from None
+        check_int(name, "period", self.period, lo=1)
+        check_int(name, "min_cluster_size", self.min_cluster_size, lo=1)
+        check_bool(name, "absorb_fragments", self.absorb_fragments)
+
 
 @dataclasses.dataclass(frozen=True)
 class DevelopmentConfig:
@@ -103,21 +127,63 @@ class DevelopmentConfig:
     ogahc: OGAHCConfig = dataclasses.field(default_factory=OGAHCConfig)
 
     def __post_init__(self):
+        name = "DevelopmentConfig"
+        nested = {"options": OptionConfig, "qlearning": QLearningConfig, "novelty": NoveltyConfig,
+                  "prediction_error": PredictionErrorConfig, "ifige": IFIGEConfig, "ogahc": OGAHCConfig}
+        for f, cls in nested.items():
+            if not isinstance(getattr(self, f), cls):
+                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        if not isinstance(self.motivation, str):
+            raise ConfigTypeError(f"{name}.motivation must be a string, got {self.motivation!r}")
         motivation_base.get(self.motivation)  # raises for an unknown name
-        for name in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"DevelopmentConfig.{name} must be a positive integer, got {v!r}")
+        check_qlearning(self.qlearning, name)  # Python numbers in range (the leaves' own check lets arrays pass)
+        for f in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
+            check_int(name, f, getattr(self, f), lo=1)
+        check_ints(name, "top_resolutions", self.top_resolutions, lo=1, length=MultiValley.obs_dim)
+        if len(self.options.resolutions) != MultiValley.obs_dim:
+            raise ValueError(f"{name}.options.resolutions must hold {MultiValley.obs_dim} integers >= 1 (one per "
+                             f"state dimension), got {self.options.resolutions!r}")
+        check_range(name, "top_init_value", self.top_init_value)
+        if self.total_steps % self.chunk_steps:
+            raise ValueError(f"{name}.total_steps={self.total_steps} must be a multiple of chunk_steps="
+                             f"{self.chunk_steps}")
         if self.ogahc.period % self.chunk_steps:
             raise ValueError(
-                f"chunk_steps={self.chunk_steps} must divide the discovery period {self.ogahc.period} so that "
-                "options only change between chunks"
+                f"{name}.chunk_steps={self.chunk_steps} must divide the discovery period ogahc.period="
+                f"{self.ogahc.period} so that options only change between chunks"
             )
         if self.chunk_steps % self.window:
-            raise ValueError(f"window={self.window} must divide chunk_steps={self.chunk_steps}")
+            raise ValueError(f"{name}.window={self.window} must divide chunk_steps={self.chunk_steps}")
+        for f in ("snapshot_steps", "graph_steps"):
+            steps = getattr(self, f)
+            if not isinstance(steps, tuple | list):
+                raise ConfigTypeError(f"{name}.{f} must be a tuple of steps, got {steps!r}")
+            for i, s in enumerate(steps):
+                check_int(name, f"{f}[{i}]", s, lo=1)
+            bad = [s for s in steps if s % self.chunk_steps or s > self.total_steps]
+            if bad:
+                raise ValueError(
+                    f"{name}.{f} must hold multiples of chunk_steps={self.chunk_steps} in (0, total_steps="
+                    f"{self.total_steps}] (what is written happens between chunks), got {bad} in {tuple(steps)!r}; "
+                    f"DevelopmentConfig.for_steps({self.total_steps}, ...) keeps the default steps that fit"
+                )
         if self.capacity_options < 2:
-            raise ValueError("capacity_options must be >= 2 (slot 0 is the exploration option)")
-        options.trace_length(self.options, self.qlearning.gamma)  # raises on a bad options.gamma or trace setting
+            raise ValueError(f"{name}.capacity_options must be >= 2 (slot 0 is the exploration option), got "
+                             f"{self.capacity_options}")
+        try:
+            options.trace_length(self.options, self.qlearning.gamma)  # λγ < 1: the trace must decay
+        except ValueError as e:
+            raise ValueError(f"{name}.options: {e}") from None
+
+    @staticmethod
+    def for_steps(total_steps: int, **kwargs) -> DevelopmentConfig:
+        """A config of `total_steps` steps whose default snapshot and graph steps are kept where they fall within
+        the run (for runs shorter than the default 150 000 steps); other fields as given in `kwargs`."""
+        defaults = {f.name: f.default for f in dataclasses.fields(DevelopmentConfig)}
+        for f in ("snapshot_steps", "graph_steps"):
+            if f not in kwargs and isinstance(total_steps, int):
+                kwargs[f] = tuple(s for s in defaults[f] if s <= total_steps)
+        return DevelopmentConfig(total_steps=total_steps, **kwargs)
 
     @property
     def motivation_config(self):
@@ -453,6 +519,9 @@ def run_development(
     if n_chunks * c.chunk_steps != c.total_steps:
         raise ValueError(f"total_steps={c.total_steps} must be a multiple of chunk_steps={c.chunk_steps}")
     folder = Path(out) if out is not None else None
+    if folder is not None:
+        claim_folder(folder, c, seeds)  # before any work: a folder of another run is refused
+    run_key = files.identity_key(files.read_identity(folder)) if folder is not None else None
 
     t0 = time.perf_counter()
     shard = seed_sharding(n)
@@ -544,7 +613,7 @@ def run_development(
 
         if folder is not None and steps_done in c.snapshot_steps:
             save_snapshot(folder / f"snapshot_{steps_done}.npz", agent, carry, tables, slots, graphs, partitions,
-                          steps_done)
+                          steps_done, run_key)
         if progress:
             sr = win_sums["successes"][-1][:, :, 1:].sum() / max(
                 1, win_sums["successes"][-1][:, :, 1:].sum() + win_sums["failures"][-1][:, :, 1:].sum()
@@ -594,6 +663,27 @@ def _signature(config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
     return {"config": config.to_dict(), "seeds": list(seeds)}
 
 
+RUN_KIND = "development"
+
+
+def run_identity(config: DevelopmentConfig, seeds: Sequence[int]) -> files.RunIdentity:
+    """The identity of a development results folder (its run.json): the config and the seeds."""
+    return files.RunIdentity(RUN_KIND, config, seeds)
+
+
+def claim_folder(folder: str | Path, config: DevelopmentConfig, seeds: Sequence[int]) -> bool:
+    """Make `folder` the results folder of (config, seeds) before the run (`files.claim`): refused where it is not
+    writable or holds another run, or holds snapshots of a run it does not name. Returns True where the run is
+    finished there."""
+    folder = Path(folder)
+    ident = run_identity(config, seeds)
+    if (folder.is_dir() and files.read_identity(folder) is None and not (folder / files.CONFIG_FILE).exists()
+            and not (folder / CHECKPOINT_FILE).exists() and any(folder.glob("snapshot_*.npz"))):
+        raise files.FileFormatError(f"{folder} holds snapshots of a run that it does not name (no "
+                                    f"{files.IDENTITY_FILE}, {files.CONFIG_FILE} or checkpoint); {files.FIX_FOLDER}")
+    return files.claim(folder, ident)
+
+
 def _metrics(win_sums, chunk_vals, window: int):
     cat = {k: np.concatenate(v, axis=1) for k, v in win_sums.items()}  # (S, W, ...) per chunk -> all windows
     succ, fail, choices = cat["successes"], cat["failures"], cat["choices"]
@@ -618,16 +708,21 @@ def _metrics(win_sums, chunk_vals, window: int):
 
 
 def save_results(res: Results, folder: Path) -> None:
+    """Write config.json and metrics.npz (last) of a run into `folder`, which must be this run's or hold no run
+    (`files.ensure_identity`: its run.json is written first where it has none)."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    ident = run_identity(res.config, res.seeds)
+    key = files.ensure_identity(folder, ident)
     files.write_json(folder / files.CONFIG_FILE, {
         "config": res.config.to_dict(), "seeds": res.seeds, "timings": res.timings,
         "final_skills": [[list(p) for p in sk] for sk in res.final_skills], "run": files.run_info(),
+        files.RUN_KEY: key,
     })
     arrays = {f"metric/{k}": v for k, v in res.metrics.items()}
     arrays.update({f"per_skill/{k}": v for k, v in res.per_skill.items()})
     arrays["steps"] = res.steps
     arrays["chunk_steps"] = res.chunk_steps
+    arrays[files.RUN_KEY] = np.asarray(key)
     for step, recs in res.graphs.items():
         for i, rec in enumerate(recs):
             for k, v in rec.items():
@@ -635,7 +730,8 @@ def save_results(res: Results, folder: Path) -> None:
     files.write_npz(folder / files.METRICS_FILE, arrays)
 
 
-def save_snapshot(path, agent, carry, tables, slots, graphs, partitions, step: int | None = None) -> None:
+def save_snapshot(path, agent, carry, tables, slots, graphs, partitions, step: int | None = None,
+                  run: str | None = None) -> None:
     """The agent at one step (for the task phase): skill tables, option and top-level values, CMAC offsets, slot
     map, graphs and partitions — plain arrays with a leading seed axis where they have one (`files.Snapshot`)."""
     arrays: dict[str, np.ndarray] = {}
@@ -653,14 +749,23 @@ def save_snapshot(path, agent, carry, tables, slots, graphs, partitions, step: i
             arrays[f"labels/{i}"] = np.asarray(p.labels)
         arrays[f"slots/{i}"] = np.asarray([[a, b, s] for (a, b), s in sl.items()], np.int32).reshape(-1, 3)
     arrays["n_seeds"] = np.asarray(len(graphs))
-    files.save_snapshot(path, arrays, step)
+    files.save_snapshot(path, arrays, step, run)
 
 
-def load_results(folder: str | Path) -> Results:
-    """Read a results folder written by `run_development` (plain JSON and npz)."""
+def load_results(folder: str | Path, identity: files.RunIdentity | None = None) -> Results:
+    """Read a results folder written by `run_development` (plain JSON and npz). Its files must agree with each
+    other and with the run they name (`files.verify_results`), and with `identity` where given (`run_identity`):
+    else FileFormatError names the file and what differs."""
     folder = Path(folder)
     meta = files.read_json(folder / files.CONFIG_FILE)
     arrays = files.read_npz(folder / files.METRICS_FILE)
+    try:
+        config, seeds = DevelopmentConfig.from_dict(meta["config"]), [int(s) for s in meta["seeds"]]
+    except (KeyError, TypeError, ValueError) as e:
+        raise files.FileFormatError(f"{folder / files.CONFIG_FILE}: no development config and seeds ({e}); "
+                                    f"{files.FIX_FOLDER}") from None
+    files.verify_results(folder, meta, arrays, identity, run_identity(config, seeds))
+    _check_metric_shapes(folder / files.METRICS_FILE, arrays, config, len(seeds))
     metrics = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("metric/")}
     per_skill = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("per_skill/")}
     graphs: dict[int, list[dict[str, np.ndarray]]] = {}
@@ -672,8 +777,26 @@ def load_results(folder: str | Path) -> Results:
                 recs.append({})
             recs[int(i)][name] = v
     return Results(
-        config=DevelopmentConfig.from_dict(meta["config"]), seeds=list(meta["seeds"]), steps=arrays["steps"],
+        config=config, seeds=seeds, steps=arrays["steps"],
         chunk_steps=arrays["chunk_steps"], metrics=metrics, per_skill=per_skill, graphs=graphs,
         final_skills=[[tuple(p) for p in sk] for sk in meta["final_skills"]], timings=meta["timings"],
         folder=folder,
     )
+
+
+def _check_metric_shapes(path: Path, arrays: dict[str, np.ndarray], config: DevelopmentConfig, n_seeds: int) -> None:
+    """Refuse a metrics file whose arrays do not have the shapes of its run (another run's file, or a damaged one)."""
+    n_win, n_chunks = config.total_steps // config.window, config.total_steps // config.chunk_steps
+    for key, shape in (("steps", (n_win,)), ("chunk_steps", (n_chunks,))):
+        if key not in arrays:
+            raise files.FileFormatError(f"{path}: no {key!r} entry; {files.FIX_FOLDER}")
+        files.check_shape(path, key, arrays[key], shape)
+    for name in WINDOW_METRICS:
+        if f"metric/{name}" in arrays:
+            files.check_shape(path, f"metric/{name}", arrays[f"metric/{name}"], (n_seeds, n_win))
+    for name in CHUNK_METRICS:
+        if f"metric/{name}" in arrays:
+            files.check_shape(path, f"metric/{name}", arrays[f"metric/{name}"], (n_seeds, n_chunks))
+    for k, v in arrays.items():
+        if k.startswith("per_skill/"):
+            files.check_shape(path, k, v, (n_seeds, n_win, config.capacity_options))

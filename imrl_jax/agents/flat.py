@@ -25,7 +25,7 @@ from imrl_jax.agents.protocol import (
     protocol_uniforms,
     record_init,
 )
-from imrl_jax.config import to_dict
+from imrl_jax.config import ConfigTypeError, check_int, check_ints, check_range, to_dict
 from imrl_jax.envs.multivalley import EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, qlearning, traces
@@ -48,13 +48,20 @@ class FlatConfig:
     trace_min: float = dataclasses.field(default=0.1, metadata={"added": True})
 
     def __post_init__(self):
-        if not isinstance(self.protocol, PhaseConfig):
-            raise TypeError(f"FlatConfig.protocol must be a PhaseConfig, got {type(self.protocol).__name__}")
-        check_qlearning(self.qlearning, "FlatConfig")
-        traces.length_for(self.trace_lambda, self.qlearning.gamma, self.trace_min)  # raises on bad values
-        if len(self.resolutions) != MultiValley.obs_dim or any(int(n) != n or n < 1 for n in self.resolutions):
-            raise ValueError(f"FlatConfig.resolutions must be {MultiValley.obs_dim} positive integers, "
-                             f"got {self.resolutions!r}")
+        name = "FlatConfig"
+        for f, cls in (("protocol", PhaseConfig), ("qlearning", QLearningConfig)):
+            if not isinstance(getattr(self, f), cls):
+                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        check_qlearning(self.qlearning, name)
+        check_int(name, "n_tilings", self.n_tilings, lo=1)
+        check_range(name, "init_value", self.init_value)
+        check_range(name, "trace_lambda", self.trace_lambda, lo=0.0, hi=1.0)
+        check_range(name, "trace_min", self.trace_min, lo=0.0, hi=1.0, lo_open=True)
+        try:
+            traces.length_for(self.trace_lambda, self.qlearning.gamma, self.trace_min)  # λγ < 1: it must decay
+        except ValueError as e:
+            raise ValueError(f"{name}: {e}") from None
+        check_ints(name, "resolutions", self.resolutions, lo=1, length=MultiValley.obs_dim)
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)

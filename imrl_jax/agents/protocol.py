@@ -27,7 +27,7 @@ import numpy as np
 from flax import struct
 
 from imrl_jax import files
-from imrl_jax.config import to_dict
+from imrl_jax.config import check_range, to_dict
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.learn.qlearning import QLearningConfig
 
@@ -51,6 +51,7 @@ class PhaseConfig:
         name = "PhaseConfig"
         if not isinstance(self.env, EnvParams):
             raise TypeError(f"{name}.env must be an EnvParams, got {type(self.env).__name__}")
+        self.env.check(f"{name}.env")  # Python numbers in their ranges (EnvParams lets arrays pass)
         for f in ("n_episodes", "n_valleys", "max_episode_steps", "chunk_steps"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -90,9 +91,11 @@ class PhaseConfig:
 
 
 def check_qlearning(q: QLearningConfig, name: str) -> None:
-    """The Q-learning parameters' ranges (both agents' configs check theirs on construction)."""
-    if not (0.0 <= q.epsilon <= 1.0 and 0.0 <= q.gamma <= 1.0 and q.lr >= 0.0):
-        raise ValueError(f"{name}.qlearning needs 0 <= epsilon, gamma <= 1 and lr >= 0, got {q}")
+    """The Q-learning parameters' ranges, as Python numbers (both agents' configs check theirs on construction;
+    `QLearningConfig` checks them too, but lets arrays and placeholders of its pytree leaves pass)."""
+    check_range(f"{name}.qlearning", "gamma", q.gamma, lo=0.0, hi=1.0)
+    check_range(f"{name}.qlearning", "epsilon", q.epsilon, lo=0.0, hi=1.0)
+    check_range(f"{name}.qlearning", "lr", q.lr, lo=0.0)
 
 
 # ----------------------------------------------------------------------------------------------- protocol
@@ -213,24 +216,61 @@ class TaskResults:
     timings: dict[str, float]
     label: str = ""
 
-    def save(self, folder: str | Path) -> None:
+    def save(self, folder: str | Path, skills: str | None = None) -> None:
+        """Write config.json and metrics.npz (last) into `folder`, which must be this run's or hold no run
+        (`files.ensure_identity`; its run.json is written first where it has none). skills: the skills digest of
+        the snapshot the lanes started from (`agents.skills.skills_digest`; None for the flat agent), part of the
+        folder's identity."""
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+        ident = task_identity(self.config, self.seeds, skills)
+        key = files.ensure_identity(folder, ident)
         files.write_json(folder / files.CONFIG_FILE, {
-            "config": to_dict(self.config), "seeds": self.seeds, "timings": self.timings, "label": self.label,
-            "total_steps": self.total_steps, "run": files.run_info(),
+            "config": to_dict(self.config) if not isinstance(self.config, dict) else self.config,
+            "seeds": self.seeds, "timings": self.timings, "label": self.label, "total_steps": self.total_steps,
+            "run": files.run_info(), files.RUN_KEY: key,
         })
         files.write_npz(folder / files.METRICS_FILE, {
             "steps_per_episode": self.steps_per_episode, "tasks": self.tasks, "solved": self.solved,
+            files.RUN_KEY: np.asarray(key),
         })
 
 
-def load_task_results(folder: str | Path, config=None) -> TaskResults:
+TASK_KIND = "tasks"
+
+
+def task_identity(config, seeds, skills: str | None = None) -> files.RunIdentity:
+    """The identity of a task-phase results folder: the config (TaskConfig or FlatConfig), the RNG seeds and, for
+    the skill agent, the skills digest of the snapshot its lanes start from."""
+    return files.RunIdentity(TASK_KIND, config, seeds, skills=skills)
+
+
+def load_task_results(folder: str | Path, config=None, skills: str | None = None, seeds=None) -> TaskResults:
+    """Read a folder `TaskResults.save` wrote. Its files must agree with each other and the run they name
+    (`files.verify_results`) and with what is given: config, skills (digest) and seeds; the arrays must have the
+    shape (seeds, episodes). Else FileFormatError names the file and what differs."""
     folder = Path(folder)
     meta = files.read_json(folder / files.CONFIG_FILE)
     arr = files.read_npz(folder / files.METRICS_FILE)
+    if not isinstance(meta, dict) or not all(k in meta for k in ("config", "seeds", "total_steps")):
+        raise files.FileFormatError(f"{folder / files.CONFIG_FILE}: not a task-phase results file; "
+                                    f"{files.FIX_FOLDER}")
+    found_seeds = [int(s) for s in meta["seeds"]]
+    expected = None
+    if config is not None or skills is not None or seeds is not None:
+        doc = files.read_identity(folder) or {}
+        expected = task_identity(config if config is not None else meta["config"],
+                                 seeds if seeds is not None else found_seeds,
+                                 skills if skills is not None else doc.get("skills"))
+    files.verify_results(folder, meta, arr, expected, task_identity(meta["config"], found_seeds))
+    stored = meta["config"] if config is None else config if isinstance(config, dict) else to_dict(config)
+    n_episodes = stored.get("protocol", {}).get("n_episodes") if isinstance(stored, dict) else None
+    path = folder / files.METRICS_FILE
+    for name in ("steps_per_episode", "tasks", "solved"):
+        if name not in arr:
+            raise files.FileFormatError(f"{path}: no {name!r} entry; {files.FIX_FOLDER}")
+        files.check_shape(path, name, arr[name], (len(found_seeds), n_episodes))
     return TaskResults(
-        config=config if config is not None else meta["config"], seeds=list(meta["seeds"]),
+        config=config if config is not None else meta["config"], seeds=found_seeds,
         steps_per_episode=arr["steps_per_episode"], tasks=arr["tasks"], solved=arr["solved"],
         total_steps=int(meta["total_steps"]), timings=meta["timings"], label=meta.get("label", ""),
     )

@@ -50,7 +50,7 @@ from imrl_jax.agents.protocol import (
     record_init,
 )
 from imrl_jax.agents.skills import Skills
-from imrl_jax.config import to_dict
+from imrl_jax.config import ConfigTypeError, check_bool, check_ints, check_range, to_dict
 from imrl_jax.envs.multivalley import EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, options, qlearning, traces
@@ -76,10 +76,22 @@ class TaskConfig:
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
 
     def __post_init__(self):
-        if not isinstance(self.protocol, PhaseConfig):
-            raise TypeError(f"TaskConfig.protocol must be a PhaseConfig, got {type(self.protocol).__name__}")
-        check_qlearning(self.qlearning, "TaskConfig")
-        options.trace_length(self.options, self.qlearning.gamma)  # raises on a bad options.gamma or trace setting
+        name = "TaskConfig"
+        for f, cls in (("protocol", PhaseConfig), ("options", OptionConfig), ("qlearning", QLearningConfig)):
+            if not isinstance(getattr(self, f), cls):
+                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        check_qlearning(self.qlearning, name)
+        check_ints(name, "top_resolutions", self.top_resolutions, lo=1, length=MultiValley.obs_dim)
+        if len(self.options.resolutions) != MultiValley.obs_dim:
+            raise ValueError(f"{name}.options.resolutions must hold {MultiValley.obs_dim} integers >= 1 (one per "
+                             f"state dimension), got {self.options.resolutions!r}")
+        check_range(name, "top_init_value", self.top_init_value)
+        for f in ("learn_options", "primitives", "primitives_where_cut_off"):
+            check_bool(name, f, getattr(self, f))
+        try:
+            options.trace_length(self.options, self.qlearning.gamma)  # λγ < 1: the trace must decay
+        except ValueError as e:
+            raise ValueError(f"{name}.options: {e}") from None
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)

@@ -2,10 +2,15 @@
 
 The adapters wrap the non-resetting functional step, return numpy arrays and Python scalars, validate actions
 on the host (the jitted step cannot raise), and render to an RGB array.
+
+After an episode ended (terminated or truncated) gymnasium's contract asks the caller to reset; further steps are
+undefined there, not refused. These adapters keep stepping the dynamics (as the functional step does, see its
+docstring) and warn once per episode, as gymnasium's own environments do (CartPole).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import gymnasium
@@ -46,6 +51,8 @@ class JaxEnvAdapter(gymnasium.Env):
         self._step = jax.jit(step_and_split)
         self._state = None
         self._key = None  # drawn from `np_random` at the first reset unless a seed is given
+        self._ended = None  # "terminated" or "truncated" once the episode has ended, until the next reset
+        self._warned = False
 
     def _check_action(self, action) -> Any:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -58,17 +65,24 @@ class JaxEnvAdapter(gymnasium.Env):
             self._key = jax.random.PRNGKey(int(self.np_random.integers(2**31)))
         self._key, sub = jax.random.split(self._key)
         obs, self._state = self._reset(sub, self.params)
+        self._ended, self._warned = None, False
         return np.asarray(obs, dtype=np.float32), {}
 
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         action = self._check_action(action)
+        if self._ended and not self._warned:
+            warnings.warn(f"step() called after the episode {self._ended} without reset(): the dynamics go on, but "
+                          "gymnasium's contract asks for reset() here", stacklevel=2)
+            self._warned = True
         self._key, (obs, self._state, reward, terminated, truncated, info) = self._step(
             self._key, self._state, action, self.params
         )
         obs, reward, terminated, truncated, info = jax.device_get((obs, reward, terminated, truncated, info))
         info = {k: (v.item() if np.ndim(v) == 0 else np.asarray(v)) for k, v in info.items()}
+        if (terminated or truncated) and not self._ended:
+            self._ended, self._warned = "terminated" if terminated else "truncated", False
         return (
             np.asarray(obs, dtype=np.float32),
             float(reward),

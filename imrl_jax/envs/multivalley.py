@@ -12,11 +12,12 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from imrl_jax.config import check_int, check_range
 
 VALLEY_SPACING = 2.0 * math.pi / 3.0  # period of sin(3p)
 FIRST_CENTRE = -math.pi / 6.0  # valley 0 centre on each axis (paper footnote 2)
@@ -44,14 +45,38 @@ class EnvParams:
     goal_speed: float = 0.03  # §4.1.3: task solved when ‖v‖₂ ≤ 0.03 in the target floor
     max_steps_in_episode: int = 10_000  # §4.1.3: tasks interrupted after 10⁴ steps
 
+    def __post_init__(self):
+        # Concrete values only (numbers, numpy or jax arrays): inside jit and vmap the fields are tracers or
+        # placeholders and pass unchecked, so the traced step is the same program (config.check_range).
+        self.check("EnvParams", leaf=True)
+
+    def check(self, name: str = "EnvParams", leaf: bool = False) -> None:
+        """Raise unless thrust, max_speed, floor_half_width and goal_speed are finite and > 0, gravity finite and
+        >= 0 and max_steps_in_episode an integer >= 1. Without `leaf` only Python numbers pass (what a config
+        holds); `name` starts the messages (e.g. "PhaseConfig.env")."""
+        for f in ("thrust", "max_speed", "floor_half_width", "goal_speed"):
+            check_range(name, f, getattr(self, f), lo=0.0, lo_open=True, leaf=leaf)
+        check_range(name, "gravity", self.gravity, lo=0.0, leaf=leaf)
+        check_int(name, "max_steps_in_episode", self.max_steps_in_episode, lo=1, leaf=leaf)
+
+
+def _dtype_kind(x) -> str:
+    """numpy's dtype kind of an array, a tracer or a Python scalar ("b", "i", "u", "f", ...)."""
+    return x.dtype.kind if hasattr(x, "dtype") else np.asarray(x).dtype.kind
+
+
+def _dtype_name(x) -> str:
+    return str(x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype)
+
 
 class MultiValley:
     """n × n valleys; `n_valleys` is the number per axis (the paper's domain: 2, i.e. 4 valleys).
 
     An out-of-range action (outside 0..3) cannot raise inside `jit`: it applies no thrust (gravity only) and
     sets `info["invalid_action"]`. A task index outside [-1, n_tasks) is clamped into the task table inside
-    `jit`. Both raise a `ValueError` when given as concrete Python/numpy integers, and in the gymnasium
-    adapter.
+    `jit`. Both raise a `ValueError` when given as concrete values (Python, numpy or jax), and in the gymnasium
+    adapter. A bool or float action or task, and an action whose shape is not the cars' batch shape, raise
+    inside `jit` too (`check_action`, `check_task`). `info["nonfinite"]` flags a state with a NaN or an infinity.
     """
 
     n_actions = 4
@@ -131,11 +156,40 @@ class MultiValley:
         return 0.5 * xp.asarray(velocity) ** 2 + g / 3.0 * (xp.sin(3.0 * xp.asarray(position)) + 1.0)
 
     def check_task(self, task) -> None:
-        """Host-side check of a concrete task index (tracers pass unchecked)."""
-        if isinstance(task, bool) or (isinstance(task, int | np.integer) and not -1 <= task < self.n_tasks):
+        """Check of a task index: a bool raises ValueError and a non-integer dtype (a float) TypeError, also inside
+        `jit` (the dtype is known when tracing); the range of a concrete index (Python, numpy or jax) raises
+        ValueError (tracers pass unchecked: inside `jit` an index outside the table is clamped into it)."""
+        if isinstance(task, bool | np.bool_) or _dtype_kind(task) == "b":
+            raise ValueError(f"task must be -1 (developmental) or an int in [0, {self.n_tasks}), got {task!r}")
+        if _dtype_kind(task) not in "iu":
+            raise TypeError(f"task must be an integer (-1 = developmental), got {task!r} of dtype "
+                            f"{_dtype_name(task)}")
+        concrete = not isinstance(task, jax.core.Tracer)
+        if concrete and np.any((np.asarray(task) < -1) | (np.asarray(task) >= self.n_tasks)):
             raise ValueError(
                 f"task must be -1 (developmental) or an int in [0, {self.n_tasks}), got {task!r}"
             )
+
+    def check_action(self, action, batch_shape: tuple[int, ...] = ()) -> None:
+        """Check of an action for cars of `batch_shape` (what `step` runs first). Raised also inside `jit`: a dtype
+        that is not an integer one (TypeError; a bool: ValueError) and a shape other than `batch_shape`
+        (ValueError: one action per car, an action vector for one car would broadcast it into a batch of cars).
+        Raised only outside `jit`: a concrete value outside 0..3 (ValueError); inside `jit` such an action applies
+        no thrust and sets `info["invalid_action"]`."""
+        kind = _dtype_kind(action)
+        if kind == "b":
+            raise ValueError(f"action must be an integer in 0..{self.n_actions - 1} (NW, NE, SW, SE), got a bool "
+                             f"{action!r}")
+        if kind not in "iu":
+            raise TypeError(f"action must be an integer in 0..{self.n_actions - 1} (NW, NE, SW, SE), got {action!r} "
+                            f"of dtype {_dtype_name(action)}")
+        if tuple(np.shape(action)) != tuple(batch_shape):
+            raise ValueError(f"action must have the cars' batch shape {tuple(batch_shape)} (one action per car), got "
+                             f"shape {tuple(np.shape(action))}")
+        if not isinstance(action, jax.core.Tracer):
+            a = np.asarray(action)
+            if np.any((a < 0) | (a >= self.n_actions)):
+                raise ValueError(f"action must be in 0..{self.n_actions - 1} (NW, NE, SW, SE), got {action!r}")
 
     def random_actions(self, key: jax.Array, shape: tuple[int, ...] = ()) -> jax.Array:
         """Uniform random actions (int32, `shape`), 16 per 32-bit random word.
@@ -214,12 +268,16 @@ class MultiValley:
     def step(
         self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
-        """One step: returns (obs, state, reward, terminated, truncated, info); never resets."""
+        """One step: returns (obs, state, reward, terminated, truncated, info); never resets.
+
+        info: "invalid_action" (an action outside 0..3 inside `jit`: no thrust), "valley" (the car's valley index)
+        and "nonfinite" (the new state holds a NaN or an infinity). Bad input: see `check_action`.
+        After `terminated` the step does not stop the car: stepping on continues the dynamics from the given state,
+        the clock counts on, the reward stays −1 per step in task mode, and `terminated` is recomputed from the new
+        state (True again while the car is still slow in the target floor); `truncated` turns True once the clock
+        reaches `max_steps_in_episode` without a success at that step. Callers reset or switch the task."""
         del key  # the dynamics are deterministic
-        if isinstance(action, int | np.integer) and not 0 <= action < self.n_actions:
-            raise ValueError(f"action must be in 0..{self.n_actions - 1} (NW, NE, SW, SE), got {action!r}")
-        # one action per car: an action vector for one car would broadcast the car into a batch of cars
-        chex.assert_shape(action, state.position.shape[:-1])
+        self.check_action(action, state.position.shape[:-1])
         position, velocity, valid = self.physics(state.position, state.velocity, action, params)
         time = state.time + 1
         in_task = state.task >= 0
@@ -230,7 +288,10 @@ class MultiValley:
         truncated = in_task & ~terminated & (time >= params.max_steps_in_episode)
         reward = jnp.where(in_task, -1.0, 0.0).astype(jnp.float32)
         new_state = EnvState(position=position, velocity=velocity, time=time, task=state.task)
-        info = {"invalid_action": ~valid, "valley": self.valley_index(position)}
+        # True where the new state holds a NaN or an infinity (from a state or params given so): the clip and the
+        # walls do not remove a NaN, which then stays in every later state
+        nonfinite = ~(jnp.all(jnp.isfinite(position), axis=-1) & jnp.all(jnp.isfinite(velocity), axis=-1))
+        info = {"invalid_action": ~valid, "valley": self.valley_index(position), "nonfinite": nonfinite}
         return self.get_obs(new_state), new_state, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------------------------------- pictures

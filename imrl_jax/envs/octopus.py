@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from imrl_jax.config import check_bool, check_int, check_range
+
 # Node masses m_0..m_12 of the original's default 12-compartment arm (docs/octopus.md; not monotone, kept as is).
 MASSES_12 = (
     1.0, 0.9900990099, 0.9803921569, 0.9708737864, 0.9615384615, 0.9523809524, 0.8433962264,
@@ -67,26 +69,42 @@ class EnvParams:
     """Every constant of the simulator (docs/octopus.md) with the original's default."""
 
     masses: jax.Array = struct.field(default_factory=_default_masses)  # (N+1,) m_j of U_j and L_j
-    gravity: float = 0.01  # §2: (0, −0.01 m) on every node ...
+    gravity: float = 0.01  # (0, −0.01 m) on every node ...
     surface_level: float = 5.0  # ... cancelled by (0, +0.01 m) strictly below y = 5
     buoyancy: float = 0.08  # in the original's settings but unused by it (docs/octopus.md); unused here too
-    c_act: float = 0.1  # §2 muscle constants: active,
+    c_act: float = 0.1  # muscle constants: active,
     c_pas: float = 0.05  # passive,
     c_damp: float = -0.3  # damping
-    slack: float = 0.4  # §2: a muscle pulls only beyond λ = L/ℓ0 > 0.4
-    pressure: float = 10.0  # §2: ΔP = 10 (|A| − |A0|)
-    drag_tangential: float = 0.2  # §2 water drag along the arm axis,
+    slack: float = 0.4  # a muscle pulls only beyond λ = L/ℓ0 > 0.4
+    pressure: float = 10.0  # ΔP = 10 (|A| − |A0|)
+    drag_tangential: float = 0.2  # water drag along the arm axis,
     drag_normal: float = 1.0  # and across it
-    repulsion_strength: float = 0.04  # §2: 0.04 / r^2.3 between any two nodes closer than 0.7
+    repulsion_strength: float = 0.04  # 0.04 / r^2.3 between any two nodes closer than 0.7
     repulsion_exponent: float = 2.3
     repulsion_range: float = 0.7
-    h: float = 0.2  # §3: RK4 step (do not change: 0.4 is wrong, 0.5 blows up)
-    n_substeps: int = struct.field(pytree_node=False, default=25)  # §3: RK4 steps per environment step
+    h: float = 0.2  # RK4 step (do not change: 0.4 is wrong, 0.5 blows up)
+    n_substeps: int = struct.field(pytree_node=False, default=25)  # RK4 steps per environment step
     target: jax.Array = struct.field(default_factory=_default_target)  # (2,) target point (task mode)
     has_target: bool = True  # False = developmental period (reward 0, never ends)
     step_reward: float = -0.01  # paper §4.2.3
     target_reward: float = 100.0  # paper §4.2.3
     max_steps_in_episode: int = 1000  # paper §4.2.3
+
+    def __post_init__(self):
+        # Concrete values only (numbers, numpy or jax arrays): inside jit and vmap the fields are tracers or
+        # placeholders and pass unchecked, so the traced step is the same program (config.check_range).
+        name = "EnvParams"
+        check_range(name, "masses", self.masses, lo=0.0, lo_open=True, leaf=True)
+        for f in ("surface_level", "buoyancy", "c_damp", "repulsion_exponent", "step_reward", "target_reward"):
+            check_range(name, f, getattr(self, f), leaf=True)
+        for f in ("gravity", "c_act", "c_pas", "slack", "pressure", "drag_tangential", "drag_normal",
+                  "repulsion_strength", "repulsion_range"):
+            check_range(name, f, getattr(self, f), lo=0.0, leaf=True)
+        check_range(name, "h", self.h, lo=0.0, lo_open=True, leaf=True)
+        check_int(name, "n_substeps", self.n_substeps, lo=1)
+        check_range(name, "target", self.target, leaf=True)
+        check_bool(name, "has_target", self.has_target, leaf=True)
+        check_int(name, "max_steps_in_episode", self.max_steps_in_episode, lo=1, leaf=True)
 
 
 def _float():
@@ -244,6 +262,18 @@ class OctopusArm:
         return low.astype(np.float32), high.astype(np.float32)
 
     # ----------------------------------------------------------------------------------------------- actions
+    def check_action(self, action) -> None:
+        """What `step` refuses: a bool or non-real dtype (TypeError), a shape other than (action_dim,)
+        (ValueError), both also inside `jit`; a NaN in a concrete action (ValueError, outside `jit` only)."""
+        kind = action.dtype.kind if hasattr(action, "dtype") else np.asarray(action).dtype.kind
+        if kind not in "iuf":
+            raise TypeError(f"action must be a real array of shape ({self.action_dim},), got {action!r}")
+        if np.shape(action) != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {np.shape(action)}")
+        if not isinstance(action, jax.core.Tracer) and np.any(np.isnan(np.asarray(action, np.float64))):
+            raise ValueError(f"action must not hold a NaN (inside jit a NaN entry is taken as 0 and "
+                             f"info['invalid_action'] set), got {np.asarray(action)}")
+
     def muscle_activations(self, action: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(N, 3) activations [dorsal, transversal, ventral] ∈ [0, 1] per compartment from the base, and a flag
         saying the action held a NaN (replaced by 0)."""
@@ -514,8 +544,22 @@ class OctopusArm:
         self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, Any]]:
         """One environment step (25 RK4 sub-steps): returns (obs, state, reward, terminated, truncated, info);
-        never resets. The target is tested once, after integration (docs/octopus.md)."""
+        never resets. The target is tested once, after integration (docs/octopus.md).
+
+        info: "invalid_action" (a NaN action inside `jit`, its NaN entries taken as 0), "target_inside" and
+        "nonfinite" (the new state holds a NaN or an infinity). Bad input: an action of the wrong shape
+        (ValueError) or of a bool or non-real dtype (TypeError), and `params.masses` or `params.target` of the
+        wrong shape (ValueError), raise also inside `jit`; a NaN in a concrete action (outside `jit`) raises
+        ValueError.
+        After `terminated` the step does not stop the arm: stepping on continues the dynamics, the clock counts
+        on, and the reward is +100 again at every step at which the target is inside a compartment (−0.01 at the
+        others); `truncated` turns True once the clock reaches `max_steps_in_episode` at a step without a hit."""
         del key  # the dynamics are deterministic
+        self.check_action(action)
+        n = self.n_compartments
+        if np.shape(params.masses) != (n + 1,) or np.shape(params.target) != (2,):
+            raise ValueError(f"params.masses must have shape ({n + 1},) and params.target (2,), got "
+                             f"{np.shape(params.masses)} and {np.shape(params.target)}")
         # one arm (vmap for many): `pack` would flatten a batch of arms into one wrong integrator vector
         chex.assert_shape([state.pos, state.vel], (2, self.n_compartments, 2))
         chex.assert_rank([state.theta, state.omega], 0)
@@ -529,7 +573,7 @@ class OctopusArm:
         terminated = has_target & hit
         truncated = has_target & ~terminated & (time >= params.max_steps_in_episode)
         reward = jnp.where(has_target, jnp.where(hit, params.target_reward, params.step_reward), 0.0)
-        info = {"invalid_action": invalid, "target_inside": hit}
+        info = {"invalid_action": invalid, "target_inside": hit, "nonfinite": ~jnp.all(jnp.isfinite(y))}
         return self.get_obs(new_state), new_state, reward.astype(state.pos.dtype), terminated, truncated, info
 
     # ----------------------------------------------------------------------------------------------- pictures

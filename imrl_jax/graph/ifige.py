@@ -38,6 +38,7 @@ from flax import struct
 from scipy.spatial import cKDTree
 
 from imrl_jax import ops
+from imrl_jax.config import check_int, check_range
 from imrl_jax.graph.transition_graph import TransitionGraph
 
 KMEANS_ITERATIONS = 10  # at most 10 iterations of the 2-means split [D] (docs/graph.md)
@@ -58,12 +59,9 @@ class IFIGEConfig:
     n_exemplars: int = 25  # §3.2.1: n_v "typically 25" exemplars per node
 
     def __post_init__(self):
-        if not (np.isfinite(self.alpha) and 0.0 < self.alpha <= 1.0):
-            raise ValueError(f"alpha must lie in (0, 1], got {self.alpha!r}")
-        if not (np.isfinite(self.zeta) and self.zeta > 0.0):
-            raise ValueError(f"zeta must be a positive number, got {self.zeta!r}")
-        if not isinstance(self.n_exemplars, int | np.integer) or self.n_exemplars < 2:
-            raise ValueError(f"n_exemplars must be an integer >= 2, got {self.n_exemplars!r}")
+        check_range("IFIGEConfig", "alpha", self.alpha, lo=0.0, hi=1.0, lo_open=True)
+        check_range("IFIGEConfig", "zeta", self.zeta, lo=0.0, lo_open=True)
+        check_int("IFIGEConfig", "n_exemplars", self.n_exemplars, lo=2)
 
 
 class IFIGECapacityError(RuntimeError):
@@ -495,7 +493,11 @@ class IFIGE:
             raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
         if not isinstance(n_actions, int | np.integer) or n_actions < 1:
             raise ValueError(f"n_actions must be a positive integer, got {n_actions!r}")
-        self.config = IFIGEConfig(alpha=float(alpha), zeta=float(zeta), n_exemplars=int(n_exemplars))
+        # numbers as Python floats and ints (numpy ones from a saved graph); anything else (a bool, a string, a
+        # float n_exemplars) reaches the config's checks as given
+        real = lambda v: float(v) if isinstance(v, int | float | np.number) and not isinstance(v, bool) else v  # noqa: E731
+        self.config = IFIGEConfig(alpha=real(alpha), zeta=real(zeta),
+                                  n_exemplars=int(n_exemplars) if isinstance(n_exemplars, np.integer) else n_exemplars)
         self.dim = int(dim)
         self.capacity = int(capacity)
         self.n_actions = int(n_actions)

@@ -293,7 +293,7 @@ class _Agglomerator:
 
 def _identities(assign: np.ndarray, inherit: np.ndarray, constraint: np.ndarray, next_id: int):
     """Give every final cluster an identity: the one most of its constraint-labelled nodes carry (else the one most
-    of its inherited labels carry); when several claim one identity the largest cluster keeps it [D, §3]."""
+    of its inherited labels carry); when several claim one identity the largest cluster keeps it [D, docs/ogahc.md]."""
     clusters, members = np.unique(assign, return_inverse=True)
     sizes = np.bincount(members)
     claims = []  # (claimed identity, sizes, votes, cluster)

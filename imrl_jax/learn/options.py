@@ -23,6 +23,7 @@ import numpy as np
 from flax import struct
 
 from imrl_jax import ops
+from imrl_jax.config import check_bool, check_int, check_ints, check_range
 from imrl_jax.learn import cmac, qlearning, traces
 
 EXPLORATION = 0  # slot of the exploration option
@@ -55,6 +56,24 @@ class OptionConfig:
     # and drops pairs whose eligibility falls below trace_min (MMLF's default 0.1). Not with intra_option.
     trace_lambda: float = struct.field(pytree_node=False, default=0.0, metadata={"added": True})
     trace_min: float = struct.field(pytree_node=False, default=0.1, metadata={"added": True})
+
+    def __post_init__(self):
+        # beta, the rewards, resolutions and n_tilings are pytree leaves: tracers and placeholders inside jit and
+        # vmap pass unchecked (config.check_range); the other fields are static.
+        name = "OptionConfig"
+        check_range(name, "beta", self.beta, lo=0.0, hi=1.0, leaf=True)
+        for f in ("step_reward", "failure_reward", "init_value"):
+            check_range(name, f, getattr(self, f), leaf=True)
+        check_ints(name, "resolutions", self.resolutions, lo=1, leaf=True)
+        check_int(name, "n_tilings", self.n_tilings, lo=1, leaf=True)
+        check_bool(name, "intra_option", self.intra_option)
+        check_range(name, "gamma", self.gamma, lo=0.0, hi=1.0, allow_none=True)
+        check_range(name, "trace_lambda", self.trace_lambda, lo=0.0, hi=1.0)
+        check_range(name, "trace_min", self.trace_min, lo=0.0, hi=1.0, lo_open=True)
+        if self.trace_lambda > 0 and self.intra_option:
+            raise ValueError(f"{name}.trace_lambda > 0 does not combine with {name}.intra_option")
+        if self.gamma is not None:
+            trace_length(self, self.gamma)  # lambda * gamma < 1 (the trace must decay)
 
 
 @struct.dataclass
@@ -275,17 +294,18 @@ def terminates(table: SkillTable, o, s_next: jax.Array, key: jax.Array, beta: fl
 
 
 def discount(config: OptionConfig, gamma: float) -> float:
-    """The skills' discount: `config.gamma`, or the shared `gamma` when that is None."""
-    g = gamma if config.gamma is None else config.gamma
-    if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 <= g <= 1.0:
-        raise ValueError(f"options.gamma must be None or a number in [0, 1], got {config.gamma!r}")
-    return float(g)
+    """The skills' discount: `config.gamma`, or the shared `gamma` (the Q-learning config's) when that is None."""
+    if config.gamma is None:
+        check_range("QLearningConfig", "gamma", gamma, lo=0.0, hi=1.0)
+        return float(gamma)
+    check_range("OptionConfig", "gamma", config.gamma, lo=0.0, hi=1.0)
+    return float(config.gamma)
 
 
 def trace_length(config: OptionConfig, gamma: float) -> int:
     """Entries of a skill's eligibility trace (1 = one-step learning); raises on bad trace settings."""
     if config.trace_lambda > 0 and config.intra_option:
-        raise ValueError("options.trace_lambda > 0 does not combine with options.intra_option")
+        raise ValueError("OptionConfig.trace_lambda > 0 does not combine with OptionConfig.intra_option")
     return traces.length_for(config.trace_lambda, discount(config, gamma), config.trace_min)
 
 

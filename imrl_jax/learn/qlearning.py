@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from imrl_jax import ops
+from imrl_jax.config import check_range
 
 
 @struct.dataclass
@@ -18,6 +19,12 @@ class QLearningConfig:
     gamma: float = 0.99  # paper §4.1.2: discount factor
     epsilon: float = 0.01  # paper §4.1.2: all policies ε-greedy
     lr: float = 1.0  # paper §4.1.2: learning rate 1 (multi-valley CMACs)
+
+    def __post_init__(self):
+        # pytree leaves: tracers and placeholders inside jit and vmap pass unchecked (config.check_range)
+        check_range("QLearningConfig", "gamma", self.gamma, lo=0.0, hi=1.0, leaf=True)
+        check_range("QLearningConfig", "epsilon", self.epsilon, lo=0.0, hi=1.0, leaf=True)
+        check_range("QLearningConfig", "lr", self.lr, lo=0.0, leaf=True)
 
 
 def max_available(q: jax.Array, mask: jax.Array | None = None) -> jax.Array:

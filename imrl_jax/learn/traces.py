@@ -35,9 +35,11 @@ class Trace:
 
 
 def length_for(lam: float, gamma: float, min_value: float = 0.1) -> int:
-    """Entries needed to hold every pair whose eligibility (λγ)^k is still ≥ min_value (1 for λ = 0)."""
-    if not 0.0 <= lam <= 1.0 or not 0.0 < gamma <= 1.0:
-        raise ValueError(f"trace needs 0 <= lambda <= 1 and 0 < gamma <= 1, got lambda={lam}, gamma={gamma}")
+    """Entries needed to hold every pair whose eligibility (λγ)^k is still ≥ min_value (1 for λ = 0, where any γ in
+    [0, 1] will do)."""
+    if not 0.0 <= lam <= 1.0 or not 0.0 <= gamma <= 1.0 or (lam > 0.0 and gamma == 0.0):
+        raise ValueError(f"trace needs 0 <= lambda <= 1 and 0 < gamma <= 1 (0 <= gamma with lambda = 0), got "
+                         f"lambda={lam}, gamma={gamma}")
     if not 0.0 < min_value <= 1.0:
         raise ValueError(f"trace min_value must lie in (0, 1], got {min_value}")
     decay = lam * gamma

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from imrl_jax import ops
+from imrl_jax.config import check_bool, check_int, check_range
 
 
 @struct.dataclass
@@ -34,6 +35,16 @@ class NoveltyConfig:
     capacity: int = struct.field(pytree_node=False, default=2500)  # paper §3.3 footnote 1: |S_o| ≤ 2 500
     n_candidates: int = struct.field(pytree_node=False, default=25)  # MMLF: 25 random candidates for eviction
     exact: bool = struct.field(pytree_node=False, default=False)  # exact candidate NN distances instead of cache
+
+    def __post_init__(self):
+        name = "NoveltyConfig"
+        check_range(name, "b", self.b, lo=0.0, lo_open=True, leaf=True)  # a leaf: tracers pass unchecked
+        check_int(name, "k", self.k, lo=1)
+        check_int(name, "capacity", self.capacity, lo=1)
+        if self.capacity < self.k:
+            raise ValueError(f"{name}.capacity must be >= {name}.k = {self.k}, got {self.capacity}")
+        check_int(name, "n_candidates", self.n_candidates, lo=1)
+        check_bool(name, "exact", self.exact)
 
 
 @struct.dataclass

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from imrl_jax import ops
+from imrl_jax.config import check_int, check_range
 
 
 @struct.dataclass
@@ -26,6 +27,14 @@ class PredictionErrorConfig:
     sigma: float = 1e4  # paper §4.1.2: scale of the prediction error
     k: int = struct.field(pytree_node=False, default=10)  # paper §3.3: 10-nearest-neighbour regression
     capacity: int = struct.field(pytree_node=False, default=2500)  # paper §3.3: |T_o| ≤ 2 500
+
+    def __post_init__(self):
+        name = "PredictionErrorConfig"
+        check_range(name, "sigma", self.sigma, lo=0.0, lo_open=True, leaf=True)  # a leaf: tracers pass unchecked
+        check_int(name, "k", self.k, lo=1)
+        check_int(name, "capacity", self.capacity, lo=1)
+        if self.capacity < self.k:
+            raise ValueError(f"{name}.capacity must be >= {name}.k = {self.k}, got {self.capacity}")
 
 
 @struct.dataclass

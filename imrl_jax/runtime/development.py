@@ -22,8 +22,10 @@ from imrl_jax.agents.development import (
     CHECKPOINT_FILE,
     DevelopmentConfig,
     Results,
+    claim_folder,
     load_results,
     run_development,
+    run_identity,
     save_results,
 )
 from imrl_jax.config import config_hash
@@ -58,6 +60,8 @@ def develop(
     t0 = time.perf_counter()
     groups = [[int(x) for x in g] for g in np.array_split(np.asarray(seeds), processes)]
     folder = Path(out) if out is not None else None
+    if folder is not None:
+        claim_folder(folder, config, seeds)  # before any work: a folder of another run is refused
     part_dirs = [folder / "parts" / f"s{g[0]}-{g[-1]}x{len(g)}" if folder is not None else None for g in groups]
     calls = [((config, g, d, progress, checkpoint_every, f"{config.motivation} seeds {g[0]}-{g[-1]}"), {})
              for g, d in zip(groups, part_dirs, strict=True)]
@@ -69,7 +73,7 @@ def develop(
             name = f"snapshot_{step}.npz"
             if all((d / name).exists() for d in part_dirs):
                 merged = merge_snapshots([files.load_snapshot(d / name) for d in part_dirs])
-                files.save_snapshot(folder / name, merged, step)
+                files.save_snapshot(folder / name, merged, step, files.identity_key(files.read_identity(folder)))
         res.folder = folder
         save_results(res, folder)
         shutil.rmtree(folder / "parts", ignore_errors=True)
@@ -81,9 +85,7 @@ def _run_part(config: DevelopmentConfig, seeds: list[int], out: Path | None, pro
               checkpoint_every: int | None, label: str) -> Results:
     """One group of `develop` (in its worker): reuse a finished part, else run (or resume) it."""
     if out is not None and files.is_finished(out):
-        res = load_results(out)
-        if res.seeds == seeds and res.config.to_dict() == config.to_dict():
-            return res
+        return load_results(out, run_identity(config, seeds))  # refused where it is another run's
     return run_development(config, seeds, out=out, progress=progress, checkpoint_every=checkpoint_every,
                            label=label)
 
@@ -137,14 +139,22 @@ def merge_snapshots(parts: Sequence[files.Snapshot]) -> dict[str, np.ndarray]:
 
 def run_or_load(config: DevelopmentConfig, seeds: Sequence[int], root: str | Path = "results/development",
                 progress: bool = True, processes: int = 1) -> Results:
-    """Results of (config, seeds) from `root/<config-hash>-s<seeds>/` if finished there, else run and save them."""
+    """Results of (config, seeds) from `root/<config-hash>-s<seeds>/` if finished there, else run and save them.
+    A finished folder there is read only where its identity, config.json and metrics.npz are this run's
+    (`load_results`); a folder of another run raises FileFormatError naming it, before any work."""
     seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must not be empty")
     tag = f"{config_hash(config)}-s{seeds[0]}-{seeds[-1]}x{len(seeds)}"
     folder = Path(root) / tag
+    ident = run_identity(config, seeds)
     if files.is_finished(folder):
-        res = load_results(folder)
-        if res.seeds == seeds:
-            if progress:
-                log.info("[development %s] loaded finished run from %s", config.motivation, folder)
-            return res
+        res = load_results(folder, ident)
+        for step in config.snapshot_steps:  # a snapshot there of another run is refused too
+            if (folder / f"snapshot_{step}.npz").exists():
+                files.check_snapshot_of(folder, folder / f"snapshot_{step}.npz")
+        if progress:
+            log.info("[development %s] loaded finished run from %s", config.motivation, folder)
+        return res
+    claim_folder(folder, config, seeds)
     return develop(config, seeds, out=folder, progress=progress, processes=processes)

@@ -43,11 +43,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from imrl_jax import files
-from imrl_jax.agents.protocol import TaskResults, records_to_arrays
+from imrl_jax.agents.protocol import TaskResults, records_to_arrays, task_identity
 from imrl_jax.agents.skill_agent import SkillAgent, TaskConfig
 from imrl_jax.agents.skills import Capacity, read_snapshot, skills_from_snapshot, stack_skills
 from imrl_jax.runtime.lanes import Chunk, run_signature
-from imrl_jax.runtime.tasks import run_flat
+from imrl_jax.runtime.tasks import check_checkpoint_path, run_flat
 from imrl_jax.runtime.variates import variate_block
 
 log = logging.getLogger(__name__)
@@ -104,6 +104,7 @@ class WorkQueue:
         if missing:
             raise ValueError(f"no capacity for the lane groups {missing} (capacities given for {sorted(caps)})")
         q = cls(folder)
+        files.check_writable(q.folder)
         q.folder.mkdir(parents=True, exist_ok=True)
         with q._locked():
             files.write_json(q.folder / cls.FILE, {"capacities": {g: list(c) for g, c in caps.items()},
@@ -249,21 +250,47 @@ def lane_items(label: str, snapshot: str | Path, seeds: Sequence[int], folder: s
     groups = list(groups) if groups is not None else [""] * len(seeds)
     if len(groups) != len(seeds):
         raise ValueError(f"{label}: {len(groups)} groups for {len(seeds)} seeds")
+    doc = files.read_identity(folder) if Path(folder).is_dir() else None
+    run = {} if doc is None else {"run": files.identity_key(doc)}  # the setting folder's run, kept in its lane files
     return [{"kind": "lane", "label": label, "snapshot": str(snapshot), "seed": int(s), "index": k,
-             "folder": str(folder), "group": str(g)} for k, (s, g) in enumerate(zip(seeds, groups, strict=True))
-            if not _lane_file(folder, k).exists()]
+             "folder": str(folder), "group": str(g), **run}
+            for k, (s, g) in enumerate(zip(seeds, groups, strict=True)) if not _lane_file(folder, k).exists()]
 
 
 def _lane_file(folder: str | Path, index: int) -> Path:
     return Path(folder) / f"lane_{index}.npz"
 
 
-def collect(config: TaskConfig, label: str, seeds: Sequence[int], folder: str | Path) -> TaskResults:
-    """A setting's results from the lane files the pool wrote into `folder`, saved there as `TaskResults`."""
+def claim_setting(config: TaskConfig, seeds: Sequence[int], folder: str | Path, skills: str | None = None) -> bool:
+    """Make `folder` the results folder of a setting before its lanes are queued (`files.claim`, the identity of
+    `protocol.task_identity` with the skills digest of its snapshot): refused where it holds another run. Returns
+    True where the setting is finished there."""
+    return files.claim(folder, task_identity(config, seeds, skills))
+
+
+def collect(config: TaskConfig, label: str, seeds: Sequence[int], folder: str | Path,
+            skills: str | None = None) -> TaskResults:
+    """A setting's results from the lane files the pool wrote into `folder`, saved there as `TaskResults` (with
+    the skills digest `skills` in its identity). The folder must be this setting's (`files.check_identity`) and
+    every lane file this run's, of one lane's shape; else FileFormatError names the file."""
+    folder = Path(folder)
+    ident = task_identity(config, seeds, skills)
+    files.check_identity(folder, ident)
+    doc = files.read_identity(folder)
     missing = [k for k in range(len(seeds)) if not _lane_file(folder, k).exists()]
     if missing:
         raise FileNotFoundError(f"{label}: lanes {missing} have no results in {folder} yet (run the pool again)")
     rows = [files.read_npz(_lane_file(folder, k)) for k in range(len(seeds))]
+    n_ep = config.protocol.n_episodes
+    for k, r in enumerate(rows):
+        path = _lane_file(folder, k)
+        for name in ("steps_per_episode", "tasks", "solved"):
+            if name not in r:
+                raise files.FileFormatError(f"{path}: no {name!r} entry; {files.FIX}")
+            files.check_shape(path, name, r[name], (n_ep,))
+        if doc is not None and files.RUN_KEY in r and str(r[files.RUN_KEY]) != files.identity_key(doc):
+            raise files.FileFormatError(f"{path} is a lane of another run than {folder / files.IDENTITY_FILE}; "
+                                        f"{files.FIX}")
     lane_steps, core_s = int(sum(int(r["steps"]) for r in rows)), float(sum(float(r["core_s"]) for r in rows))
     res = TaskResults(config=config, seeds=[int(s) for s in seeds], label=label,
                         steps_per_episode=np.stack([r["steps_per_episode"] for r in rows]),
@@ -271,7 +298,7 @@ def collect(config: TaskConfig, label: str, seeds: Sequence[int], folder: str | 
                         total_steps=int(max(int(r["steps"]) for r in rows)),
                         timings={"lane_steps": lane_steps, "core_s": core_s,
                                  "lane_steps_per_core_s": lane_steps / max(core_s, 1e-9), "pool": True})
-    res.save(folder)
+    res.save(folder, skills=skills)
     for k in range(len(seeds)):
         _lane_file(folder, k).unlink()
     return res
@@ -287,6 +314,7 @@ def run_pool(config: TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, prog
     of any group. Returns the files and folders written."""
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
+    check_checkpoint_path(checkpoint)  # before any compile: its folder must be writable
     caps = queue.capacities
     agents: dict[int, tuple] = {}  # option capacity -> (agent, jitted init, chunk)
 
@@ -344,8 +372,9 @@ def run_pool(config: TaskConfig, queue: WorkQueue, batch: int = POOL_BATCH, prog
         lengths, tasks_, solved = records_to_arrays(ln.state.record)
         path = _lane_file(ln.item["folder"], ln.item["index"])
         path.parent.mkdir(parents=True, exist_ok=True)
+        run = {files.RUN_KEY: np.asarray(ln.item["run"])} if "run" in ln.item else {}
         files.write_npz(path, {"steps_per_episode": lengths, "tasks": tasks_, "solved": solved,
-                                    "steps": np.int64(ln.steps), "core_s": np.float64(ln.core_s)})
+                               "steps": np.int64(ln.steps), "core_s": np.float64(ln.core_s), **run})
         written.append(str(path))
         if progress:
             log.info("[%s] %s lane %s done: %.1f M steps, %.0f core-s", label, ln.item["label"], ln.item["index"],

@@ -16,10 +16,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from imrl_jax import files
 from imrl_jax.agents.flat import FlatAgent, FlatConfig
-from imrl_jax.agents.protocol import TaskResults, records_to_arrays
+from imrl_jax.agents.protocol import TaskResults, records_to_arrays, task_identity
 from imrl_jax.agents.skill_agent import SkillAgent, TaskConfig
-from imrl_jax.agents.skills import read_snapshot, skills_from_snapshot, stack_skills
+from imrl_jax.agents.skills import read_snapshot, skills_digest, skills_from_snapshot, stack_skills
 from imrl_jax.runtime.lanes import Chunk, run_lanes, run_signature
 from imrl_jax.runtime.variates import variate_block
 
@@ -41,6 +42,7 @@ def run_tasks_batch(
     """
     if not sources:
         raise ValueError("sources must not be empty")
+    check_checkpoint_path(checkpoint)
     labels = list(labels) if labels is not None else [f"run{i}" for i in range(len(sources))]
     parts, keys, sizes = [], [], []
     for (snapshot, seeds, idx), lab in zip(sources, labels, strict=True):
@@ -77,18 +79,38 @@ def run_and_save(items: Sequence[tuple[Any, str | Path | Mapping | None, Sequenc
     """Run task-phase settings one after another and save each. items: (config, snapshot, seeds, label, folder,
     checkpoint); a skill setting (TaskConfig) runs as `run_tasks_batch(config, [(snapshot, seeds, seeds)],
     [label], checkpoint=...)`, the flat agent (FlatConfig, snapshot None) as `run_flat`; each is written to
-    its folder (`TaskResults.save`). For a worker process of `imrl_jax.runtime.cores.map_on_cores`: the results
-    travel as files, and a finished setting survives an interruption of the others. Returns the folders."""
-    done = []
-    for config, snapshot, seeds, label, folder, ckpt in items:
+    its folder (`TaskResults.save`, its identity with the skills digest of the snapshot). Every folder is claimed
+    before the first setting runs (`files.claim`: one of another run, or not writable, raises at once). For a
+    worker process of `imrl_jax.runtime.cores.map_on_cores`: the results travel as files, and a finished setting
+    survives an interruption of the others. Returns the folders."""
+    done, digests = [], []
+    for config, snapshot, seeds, _, folder, ckpt in items:  # every folder checked before any setting runs
+        seeds = [int(x) for x in seeds]
+        digest = None if isinstance(config, FlatConfig) else skills_digest(snapshot, seeds, config)
+        files.claim(folder, task_identity(config, seeds, digest))
+        check_checkpoint_path(ckpt)
+        digests.append(digest)
+    for (config, snapshot, seeds, label, folder, ckpt), digest in zip(items, digests, strict=True):
         seeds = [int(x) for x in seeds]
         if isinstance(config, FlatConfig):
             r = run_flat(config, seeds, progress=progress, checkpoint=ckpt)
         else:
             r = run_tasks_batch(config, [(snapshot, seeds, seeds)], [label], progress=progress, checkpoint=ckpt)[0]
-        r.save(folder)
+        r.save(folder, skills=digest)
         done.append(str(folder))
     return done
+
+
+def check_checkpoint_path(checkpoint: str | Path | None) -> None:
+    """Raise at once (before any compile) where a checkpoint cannot be written: its folder is not writable or a
+    file, or a folder is in its place; remove the temporary files a killed write of it left."""
+    if checkpoint is None:
+        return
+    path = Path(checkpoint)
+    if path.is_dir():
+        raise files.FileFormatError(f"checkpoint {path} is a folder, not a file; delete it or choose another --out")
+    files.check_writable(path.parent, "checkpoint folder")
+    files.clean_stray_tmp(path.parent)
 
 
 def run_tasks(
@@ -118,6 +140,7 @@ def run_flat(config: FlatConfig, seeds: Sequence[int] = (0,), progress: bool = T
         raise ValueError("seeds must not be empty")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {seeds}")
+    check_checkpoint_path(checkpoint)
     agent = FlatAgent(config)
     carry = jax.vmap(agent.init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
     p = config.protocol
