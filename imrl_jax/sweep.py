@@ -7,6 +7,7 @@ configs:
     seeds = [0, 1, 2, 3]
     [base]
     total_steps = 60000
+    snapshot_steps = [10000, 30000, 50000]   # each within total_steps
     [grid]
     motivation = ["novelty", "prediction_error"]
     "ogahc.psi" = [-0.075, -0.05]

@@ -502,6 +502,12 @@ def _script(rel: str):
     ("experiments/paper/fig4_graphs.py", ["--seeds", "0"]),
     ("experiments/paper/fig4_graphs.py", ["--dev-steps", "0"]),
     ("experiments/paper/fig3_domain.py", ["--n-valleys", "0"]),
+    ("experiments/paper/fig7_tasks.py", ["--seeds", "0"]),
+    ("experiments/paper/fig7_tasks.py", ["--episodes", "-1"]),
+    ("experiments/paper/fig7_tasks.py", ["--max-episode-steps", "0"]),
+    ("experiments/paper/fig7_tasks.py", ["--pool-batch", "0"]),
+    ("experiments/paper/fig7_tasks.py", ["--processes", "0"]),
+    ("experiments/paper/fig7_tasks.py", ["--task-set", "qlearning.lr=-1"]),
 ])
 def test_scripts_refuse_bad_arguments_before_any_work(rel, argv, tmp_path, capsys):
     out = tmp_path / "out"

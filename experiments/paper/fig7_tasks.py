@@ -115,6 +115,13 @@ def main(argv=None):
     ap.add_argument("--bench", type=int, default=0, metavar="STEPS",
                     help="only measure throughput: STEPS steps per lane for 10 and 100 lanes, then exit")
     args = ap.parse_args(argv)
+    for name in ("seeds", "episodes", "max_episode_steps", "smooth", "pool_batch"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.processes is not None and args.processes < 1:
+        ap.error(f"--processes must be >= 1, got {args.processes}")
+    if args.bench < 0:
+        ap.error(f"--bench must be >= 0, got {args.bench}")
     if args.bench:
         return bench(args.bench, args.runs)
     if args.quick:
