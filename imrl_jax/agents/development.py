@@ -25,7 +25,6 @@ One agent step, for one seed (all of it inside the scan):
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import time
@@ -41,160 +40,41 @@ from flax import struct
 from scipy.spatial import cKDTree
 
 from imrl_jax import files
-from imrl_jax.agents.protocol import check_qlearning
-from imrl_jax.config import (
-    ConfigTypeError,
-    check_bool,
-    check_choice,
-    check_int,
-    check_ints,
-    check_range,
-    from_dict,
-    to_dict,
+from imrl_jax.agents.development_config import DevelopmentConfig, OGAHCConfig
+from imrl_jax.agents.development_results import (
+    CHECKPOINT_FILE,
+    CHUNK_METRICS,
+    LEGACY_CHECKPOINT_FILE,
+    Results,
+    _graph_record,
+    _metrics,
+    _signature,
+    chunk_rate,
+    claim_folder,
+    load_results,
+    run_identity,
+    save_results,
+    save_snapshot,
 )
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
-from imrl_jax.graph.ifige import IFIGE, IFIGEConfig
-from imrl_jax.graph.ogahc import LINKAGES, Partition, ogahc
-from imrl_jax.graph.ogahc import _check_psi as check_psi
+from imrl_jax.graph.ifige import IFIGE
+from imrl_jax.graph.ogahc import Partition, ogahc
 from imrl_jax.graph.ogahc import skills as ogahc_skills
 from imrl_jax.learn import cmac, options, qlearning, traces
-from imrl_jax.learn.options import OptionConfig, SkillTable
-from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
+from imrl_jax.learn.options import SkillTable
+from imrl_jax.learn.qlearning import SMDPReturn
 from imrl_jax.motivation import base as motivation_base
-from imrl_jax.motivation.novelty import NoveltyConfig
-from imrl_jax.motivation.prediction_error import PredictionErrorConfig
+
+# The developmental period's API in one place (its configs and files live in development_config and
+# development_results).
+__all__ = [
+    "CHECKPOINT_FILE", "DevelopmentAgent", "DevelopmentConfig", "OGAHCConfig", "Results", "chunk_rate", "claim_folder",
+    "discover", "load_results", "option_labels", "run_development", "run_identity", "save_results", "save_snapshot",
+    "seed_sharding",
+]
 
 log = logging.getLogger(__name__)
-
-# Metric names with a (seed, window) layout in Results.metrics.
-WINDOW_METRICS = (
-    "success_ratio",
-    "n_successes",
-    "n_failures",
-    "explore_share",
-    "explore_time_share",
-    "n_choices",
-    "intrinsic_reward",
-)
-CHUNK_METRICS = ("n_nodes", "n_clusters", "n_skills", "n_installed")  # n_installed: slots given a new skill
-
-
-@dataclasses.dataclass(frozen=True)
-class OGAHCConfig:
-    """Skill discovery by OGAHC (paper §4.1.2)."""
-
-    linkage: str = "random_walk"  # §3.2.2: random-walk crossing probability for the multi-valley
-    psi: float | None = None  # §4.1.2: ψ = −0.075; None = the linkage's default in imrl_jax.graph.ogahc
-    period: int = 5_000  # §4.1.2: skill discovery every 5 000 steps
-    min_cluster_size: int = 40  # [D] 40 rather than 20: more robust (docs/ogahc.md study)
-    absorb_fragments: bool = True  # [D] skills see fragment nodes as part of the nearest established cluster
-
-    def __post_init__(self):
-        name = "OGAHCConfig"
-        check_choice(name, "linkage", self.linkage, LINKAGES)
-        check_range(name, "psi", self.psi, allow_none=True)
-        if self.psi is not None:
-            try:
-                check_psi(self.linkage, self.psi)
-            except ValueError as e:
-                raise ValueError(f"{name}.psi: {e}") from None
-        check_int(name, "period", self.period, lo=1)
-        check_int(name, "min_cluster_size", self.min_cluster_size, lo=1)
-        check_bool(name, "absorb_fragments", self.absorb_fragments)
-
-
-@dataclasses.dataclass(frozen=True)
-class DevelopmentConfig:
-    """The developmental period; defaults are the paper's multi-valley values (docs/learn.md)."""
-
-    total_steps: int = 150_000  # §4.1.2 / Fig. 5: 1.5·10⁵ developmental steps
-    motivation: str = "novelty"  # §3.3: "novelty" or "prediction_error"
-    n_valleys: int = 2  # §4.1.1: 2 × 2 valleys
-    chunk_steps: int = 5_000  # steps per jitted chunk; must divide ogahc.period
-    window: int = 1_000  # steps per metric window (must divide chunk_steps)
-    top_resolutions: tuple[int, ...] = (5, 5, 3, 3)  # §4.1.2: top-level policy 5²·3² tiles
-    top_init_value: float = 0.0  # §4.1.2: top-level values initialised to 0
-    capacity_nodes: int = 1024  # static node capacity of the skill table / IFIGE graph
-    capacity_options: int = 32  # static option slots (slot 0 = exploration)
-    snapshot_steps: tuple[int, ...] = (10_000, 30_000, 50_000, 100_000, 150_000)  # for the task phase
-    graph_steps: tuple[int, ...] = (20_000, 30_000, 50_000)  # graphs kept for Fig. 4
-    options: OptionConfig = dataclasses.field(default_factory=OptionConfig)
-    qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)
-    novelty: NoveltyConfig = dataclasses.field(default_factory=NoveltyConfig)
-    prediction_error: PredictionErrorConfig = dataclasses.field(default_factory=PredictionErrorConfig)
-    ifige: IFIGEConfig = dataclasses.field(default_factory=IFIGEConfig)
-    ogahc: OGAHCConfig = dataclasses.field(default_factory=OGAHCConfig)
-
-    def __post_init__(self):
-        name = "DevelopmentConfig"
-        nested = {"options": OptionConfig, "qlearning": QLearningConfig, "novelty": NoveltyConfig,
-                  "prediction_error": PredictionErrorConfig, "ifige": IFIGEConfig, "ogahc": OGAHCConfig}
-        for f, cls in nested.items():
-            if not isinstance(getattr(self, f), cls):
-                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
-        if not isinstance(self.motivation, str):
-            raise ConfigTypeError(f"{name}.motivation must be a string, got {self.motivation!r}")
-        motivation_base.get(self.motivation)  # raises for an unknown name
-        check_qlearning(self.qlearning, name)  # Python numbers in range (the leaves' own check lets arrays pass)
-        for f in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
-            check_int(name, f, getattr(self, f), lo=1)
-        check_ints(name, "top_resolutions", self.top_resolutions, lo=1, length=MultiValley.obs_dim)
-        if len(self.options.resolutions) != MultiValley.obs_dim:
-            raise ValueError(f"{name}.options.resolutions must hold {MultiValley.obs_dim} integers >= 1 (one per "
-                             f"state dimension), got {self.options.resolutions!r}")
-        check_range(name, "top_init_value", self.top_init_value)
-        if self.total_steps % self.chunk_steps:
-            raise ValueError(f"{name}.total_steps={self.total_steps} must be a multiple of chunk_steps="
-                             f"{self.chunk_steps}")
-        if self.ogahc.period % self.chunk_steps:
-            raise ValueError(
-                f"{name}.chunk_steps={self.chunk_steps} must divide the discovery period ogahc.period="
-                f"{self.ogahc.period} so that options only change between chunks"
-            )
-        if self.chunk_steps % self.window:
-            raise ValueError(f"{name}.window={self.window} must divide chunk_steps={self.chunk_steps}")
-        for f in ("snapshot_steps", "graph_steps"):
-            steps = getattr(self, f)
-            if not isinstance(steps, tuple | list):
-                raise ConfigTypeError(f"{name}.{f} must be a tuple of steps, got {steps!r}")
-            for i, s in enumerate(steps):
-                check_int(name, f"{f}[{i}]", s, lo=1)
-            bad = [s for s in steps if s % self.chunk_steps or s > self.total_steps]
-            if bad:
-                raise ValueError(
-                    f"{name}.{f} must hold multiples of chunk_steps={self.chunk_steps} in (0, total_steps="
-                    f"{self.total_steps}] (what is written happens between chunks), got {bad} in {tuple(steps)!r}; "
-                    f"DevelopmentConfig.for_steps({self.total_steps}, ...) keeps the default steps that fit"
-                )
-        if self.capacity_options < 2:
-            raise ValueError(f"{name}.capacity_options must be >= 2 (slot 0 is the exploration option), got "
-                             f"{self.capacity_options}")
-        try:
-            options.trace_length(self.options, self.qlearning.gamma)  # λγ < 1: the trace must decay
-        except ValueError as e:
-            raise ValueError(f"{name}.options: {e}") from None
-
-    @staticmethod
-    def for_steps(total_steps: int, **kwargs) -> DevelopmentConfig:
-        """A config of `total_steps` steps whose default snapshot and graph steps are kept where they fall within
-        the run (for runs shorter than the default 150 000 steps); other fields as given in `kwargs`."""
-        defaults = {f.name: f.default for f in dataclasses.fields(DevelopmentConfig)}
-        for f in ("snapshot_steps", "graph_steps"):
-            if f not in kwargs and isinstance(total_steps, int):
-                kwargs[f] = tuple(s for s in defaults[f] if s <= total_steps)
-        return DevelopmentConfig(total_steps=total_steps, **kwargs)
-
-    @property
-    def motivation_config(self):
-        return self.novelty if self.motivation == "novelty" else self.prediction_error
-
-    def to_dict(self) -> dict[str, Any]:
-        return to_dict(self)
-
-    @staticmethod
-    def from_dict(data: dict[str, Any]) -> DevelopmentConfig:
-        return from_dict(DevelopmentConfig, data)
 
 
 # ----------------------------------------------------------------------------------------------- device state
@@ -410,40 +290,6 @@ class DevelopmentAgent:
 
 
 # ----------------------------------------------------------------------------------------------- host loop
-@dataclasses.dataclass
-class Results:
-    """What `run_development` returns. metrics[name] has shape (n_seeds, n_windows) for window metrics (steps
-    at `steps`) and (n_seeds, n_chunks) for chunk metrics (steps at `chunk_steps`)."""
-
-    config: DevelopmentConfig
-    seeds: list[int]
-    steps: np.ndarray
-    chunk_steps: np.ndarray
-    metrics: dict[str, np.ndarray]
-    per_skill: dict[str, np.ndarray]  # successes/failures (n_seeds, n_windows, O) by option slot
-    graphs: dict[int, list[dict[str, np.ndarray]]]  # step -> per-seed {nodes, counts, labels, valley}
-    final_skills: list[list[tuple[int, int]]]
-    timings: dict[str, float]
-    folder: Path | None = None
-
-
-def _label_valleys(env: MultiValley, nodes_scaled: np.ndarray) -> np.ndarray:
-    low, high = env.bounds
-    raw = low + nodes_scaled * (high - low)
-    return env.valley_index(np.asarray(raw[:, :2]))  # numpy: no compile per graph size
-
-
-def _graph_record(env, graph, partition) -> dict[str, np.ndarray]:
-    coo = graph.counts.tocoo()
-    return {
-        "nodes": graph.nodes.astype(np.float32),
-        "edges": np.stack([coo.row, coo.col]).astype(np.int32),
-        "edge_counts": coo.data.astype(np.float32),
-        "labels": (partition.labels if partition is not None else np.full(graph.n_nodes, -1)).astype(np.int32),
-        "valley": _label_valleys(env, graph.nodes).astype(np.int32),
-    }
-
-
 def seed_sharding(n_seeds: int):
     """A function that places a pytree with a leading seed axis across the local devices (CPU devices too, see
     `jax_num_cpu_devices`), so the jitted chunk runs the seeds in parallel; identity when there is one device or
@@ -644,159 +490,3 @@ def run_development(
         if ckpt_path is not None and ckpt_path.exists():
             ckpt_path.unlink()
     return res
-
-
-def chunk_rate(res: Results) -> float:
-    """Agent steps/s of the jitted chunks after the first (which compiles), summed over the seeds — and over the
-    parts of a run split across processes, which run side by side."""
-    steps = res.config.total_steps - res.config.chunk_steps
-    parts = res.timings.get("parts", [{**res.timings, "n_seeds": len(res.seeds)}])
-    return float(sum(p["n_seeds"] * steps / p["chunks_s"] if p["chunks_s"] > 0 else np.nan for p in parts))
-
-
-CHECKPOINT_FILE = "checkpoint.npz"
-LEGACY_CHECKPOINT_FILE = "checkpoint.pkl"  # written by earlier versions; never read
-
-
-def _signature(config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
-    """What a checkpoint must match to be resumed: the config and the seeds."""
-    return {"config": config.to_dict(), "seeds": list(seeds)}
-
-
-RUN_KIND = "development"
-
-
-def run_identity(config: DevelopmentConfig, seeds: Sequence[int]) -> files.RunIdentity:
-    """The identity of a development results folder (its run.json): the config and the seeds."""
-    return files.RunIdentity(RUN_KIND, config, seeds)
-
-
-def claim_folder(folder: str | Path, config: DevelopmentConfig, seeds: Sequence[int]) -> bool:
-    """Make `folder` the results folder of (config, seeds) before the run (`files.claim`): refused where it is not
-    writable or holds another run, or holds snapshots of a run it does not name. Returns True where the run is
-    finished there."""
-    folder = Path(folder)
-    ident = run_identity(config, seeds)
-    if (folder.is_dir() and files.read_identity(folder) is None and not (folder / files.CONFIG_FILE).exists()
-            and not (folder / CHECKPOINT_FILE).exists() and any(folder.glob("snapshot_*.npz"))):
-        raise files.FileFormatError(f"{folder} holds snapshots of a run that it does not name (no "
-                                    f"{files.IDENTITY_FILE}, {files.CONFIG_FILE} or checkpoint); {files.FIX_FOLDER}")
-    return files.claim(folder, ident)
-
-
-def _metrics(win_sums, chunk_vals, window: int):
-    cat = {k: np.concatenate(v, axis=1) for k, v in win_sums.items()}  # (S, W, ...) per chunk -> all windows
-    succ, fail, choices = cat["successes"], cat["failures"], cat["choices"]
-    ns, nf = succ[:, :, 1:].sum(-1), fail[:, :, 1:].sum(-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        success_ratio = np.where(ns + nf > 0, ns / np.maximum(ns + nf, 1), np.nan)
-        n_choices = choices.sum(-1)
-        explore_share = np.where(n_choices > 0, choices[:, :, 0] / np.maximum(n_choices, 1), np.nan)
-    metrics = {
-        "success_ratio": success_ratio,
-        "n_successes": ns,
-        "n_failures": nf,
-        "explore_share": explore_share,
-        "n_choices": n_choices,
-        "intrinsic_reward": cat["intrinsic"],
-    }
-    metrics["explore_time_share"] = cat["explore_steps"] / window
-    for k, v in chunk_vals.items():
-        metrics[k] = np.asarray(v).T  # (S, n_chunks)
-    per_skill = {"successes": succ, "failures": fail, "choices": choices}
-    return metrics, per_skill
-
-
-def save_results(res: Results, folder: Path) -> None:
-    """Write config.json and metrics.npz (last) of a run into `folder`, which must be this run's or hold no run
-    (`files.ensure_identity`: its run.json is written first where it has none)."""
-    folder = Path(folder)
-    ident = run_identity(res.config, res.seeds)
-    key = files.ensure_identity(folder, ident)
-    files.write_json(folder / files.CONFIG_FILE, {
-        "config": res.config.to_dict(), "seeds": res.seeds, "timings": res.timings,
-        "final_skills": [[list(p) for p in sk] for sk in res.final_skills], "run": files.run_info(),
-        files.RUN_KEY: key,
-    })
-    arrays = {f"metric/{k}": v for k, v in res.metrics.items()}
-    arrays.update({f"per_skill/{k}": v for k, v in res.per_skill.items()})
-    arrays["steps"] = res.steps
-    arrays["chunk_steps"] = res.chunk_steps
-    arrays[files.RUN_KEY] = np.asarray(key)
-    for step, recs in res.graphs.items():
-        for i, rec in enumerate(recs):
-            for k, v in rec.items():
-                arrays[f"graph/{step}/{i}/{k}"] = v
-    files.write_npz(folder / files.METRICS_FILE, arrays)
-
-
-def save_snapshot(path, agent, carry, tables, slots, graphs, partitions, step: int | None = None,
-                  run: str | None = None) -> None:
-    """The agent at one step (for the task phase): skill tables, option and top-level values, CMAC offsets, slot
-    map, graphs and partitions — plain arrays with a leading seed axis where they have one (`files.Snapshot`)."""
-    arrays: dict[str, np.ndarray] = {}
-    host = jax.device_get({
-        "option_w": carry.option_w, "option_offsets": carry.option_cmac.offsets,
-        "top_w": carry.top_w, "top_offsets": carry.top_cmac.offsets,
-    })
-    arrays.update({k: np.asarray(v) for k, v in host.items()})
-    for k, v in jax.device_get(tables.__dict__).items():
-        arrays[f"table/{k}"] = np.asarray(v)
-    for i, (g, p, sl) in enumerate(zip(graphs, partitions, slots, strict=True)):
-        for k, v in g.to_arrays().items():
-            arrays[f"ifige/{i}/{k}"] = v
-        if p is not None:
-            arrays[f"labels/{i}"] = np.asarray(p.labels)
-        arrays[f"slots/{i}"] = np.asarray([[a, b, s] for (a, b), s in sl.items()], np.int32).reshape(-1, 3)
-    arrays["n_seeds"] = np.asarray(len(graphs))
-    files.save_snapshot(path, arrays, step, run)
-
-
-def load_results(folder: str | Path, identity: files.RunIdentity | None = None) -> Results:
-    """Read a results folder written by `run_development` (plain JSON and npz). Its files must agree with each
-    other and with the run they name (`files.verify_results`), and with `identity` where given (`run_identity`):
-    else FileFormatError names the file and what differs."""
-    folder = Path(folder)
-    meta = files.read_json(folder / files.CONFIG_FILE)
-    arrays = files.read_npz(folder / files.METRICS_FILE)
-    try:
-        config, seeds = DevelopmentConfig.from_dict(meta["config"]), [int(s) for s in meta["seeds"]]
-    except (KeyError, TypeError, ValueError) as e:
-        raise files.FileFormatError(f"{folder / files.CONFIG_FILE}: no development config and seeds ({e}); "
-                                    f"{files.FIX_FOLDER}") from None
-    files.verify_results(folder, meta, arrays, identity, run_identity(config, seeds))
-    _check_metric_shapes(folder / files.METRICS_FILE, arrays, config, len(seeds))
-    metrics = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("metric/")}
-    per_skill = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("per_skill/")}
-    graphs: dict[int, list[dict[str, np.ndarray]]] = {}
-    for k, v in arrays.items():
-        if k.startswith("graph/"):
-            _, step, i, name = k.split("/")
-            recs = graphs.setdefault(int(step), [])
-            while len(recs) <= int(i):
-                recs.append({})
-            recs[int(i)][name] = v
-    return Results(
-        config=config, seeds=seeds, steps=arrays["steps"],
-        chunk_steps=arrays["chunk_steps"], metrics=metrics, per_skill=per_skill, graphs=graphs,
-        final_skills=[[tuple(p) for p in sk] for sk in meta["final_skills"]], timings=meta["timings"],
-        folder=folder,
-    )
-
-
-def _check_metric_shapes(path: Path, arrays: dict[str, np.ndarray], config: DevelopmentConfig, n_seeds: int) -> None:
-    """Refuse a metrics file whose arrays do not have the shapes of its run (another run's file, or a damaged one)."""
-    n_win, n_chunks = config.total_steps // config.window, config.total_steps // config.chunk_steps
-    for key, shape in (("steps", (n_win,)), ("chunk_steps", (n_chunks,))):
-        if key not in arrays:
-            raise files.FileFormatError(f"{path}: no {key!r} entry; {files.FIX_FOLDER}")
-        files.check_shape(path, key, arrays[key], shape)
-    for name in WINDOW_METRICS:
-        if f"metric/{name}" in arrays:
-            files.check_shape(path, f"metric/{name}", arrays[f"metric/{name}"], (n_seeds, n_win))
-    for name in CHUNK_METRICS:
-        if f"metric/{name}" in arrays:
-            files.check_shape(path, f"metric/{name}", arrays[f"metric/{name}"], (n_seeds, n_chunks))
-    for k, v in arrays.items():
-        if k.startswith("per_skill/"):
-            files.check_shape(path, k, v, (n_seeds, n_win, config.capacity_options))

@@ -1,0 +1,146 @@
+"""The configs of the developmental period (paper §4.1.2): `DevelopmentConfig` with its nested `OGAHCConfig`;
+defaults are the paper's multi-valley values, and every field is checked on construction (docs/development.md)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from imrl_jax.agents.protocol import check_qlearning
+from imrl_jax.config import (
+    ConfigTypeError,
+    check_bool,
+    check_choice,
+    check_int,
+    check_ints,
+    check_range,
+    from_dict,
+    to_dict,
+)
+from imrl_jax.envs.multivalley import MultiValley
+from imrl_jax.graph.ifige import IFIGEConfig
+from imrl_jax.graph.ogahc import LINKAGES
+from imrl_jax.graph.ogahc import _check_psi as check_psi
+from imrl_jax.learn import options
+from imrl_jax.learn.options import OptionConfig
+from imrl_jax.learn.qlearning import QLearningConfig
+from imrl_jax.motivation import base as motivation_base
+from imrl_jax.motivation.novelty import NoveltyConfig
+from imrl_jax.motivation.prediction_error import PredictionErrorConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class OGAHCConfig:
+    """Skill discovery by OGAHC (paper §4.1.2)."""
+
+    linkage: str = "random_walk"  # §3.2.2: random-walk crossing probability for the multi-valley
+    psi: float | None = None  # §4.1.2: ψ = −0.075; None = the linkage's default in imrl_jax.graph.ogahc
+    period: int = 5_000  # §4.1.2: skill discovery every 5 000 steps
+    min_cluster_size: int = 40  # [D] 40 rather than 20: more robust (docs/ogahc.md study)
+    absorb_fragments: bool = True  # [D] skills see fragment nodes as part of the nearest established cluster
+
+    def __post_init__(self):
+        name = "OGAHCConfig"
+        check_choice(name, "linkage", self.linkage, LINKAGES)
+        check_range(name, "psi", self.psi, allow_none=True)
+        if self.psi is not None:
+            try:
+                check_psi(self.linkage, self.psi)
+            except ValueError as e:
+                raise ValueError(f"{name}.psi: {e}") from None
+        check_int(name, "period", self.period, lo=1)
+        check_int(name, "min_cluster_size", self.min_cluster_size, lo=1)
+        check_bool(name, "absorb_fragments", self.absorb_fragments)
+
+
+@dataclasses.dataclass(frozen=True)
+class DevelopmentConfig:
+    """The developmental period; defaults are the paper's multi-valley values (docs/learn.md)."""
+
+    total_steps: int = 150_000  # §4.1.2 / Fig. 5: 1.5·10⁵ developmental steps
+    motivation: str = "novelty"  # §3.3: "novelty" or "prediction_error"
+    n_valleys: int = 2  # §4.1.1: 2 × 2 valleys
+    chunk_steps: int = 5_000  # steps per jitted chunk; must divide ogahc.period
+    window: int = 1_000  # steps per metric window (must divide chunk_steps)
+    top_resolutions: tuple[int, ...] = (5, 5, 3, 3)  # §4.1.2: top-level policy 5²·3² tiles
+    top_init_value: float = 0.0  # §4.1.2: top-level values initialised to 0
+    capacity_nodes: int = 1024  # static node capacity of the skill table / IFIGE graph
+    capacity_options: int = 32  # static option slots (slot 0 = exploration)
+    snapshot_steps: tuple[int, ...] = (10_000, 30_000, 50_000, 100_000, 150_000)  # for the task phase
+    graph_steps: tuple[int, ...] = (20_000, 30_000, 50_000)  # graphs kept for Fig. 4
+    options: OptionConfig = dataclasses.field(default_factory=OptionConfig)
+    qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)
+    novelty: NoveltyConfig = dataclasses.field(default_factory=NoveltyConfig)
+    prediction_error: PredictionErrorConfig = dataclasses.field(default_factory=PredictionErrorConfig)
+    ifige: IFIGEConfig = dataclasses.field(default_factory=IFIGEConfig)
+    ogahc: OGAHCConfig = dataclasses.field(default_factory=OGAHCConfig)
+
+    def __post_init__(self):
+        name = "DevelopmentConfig"
+        nested = {"options": OptionConfig, "qlearning": QLearningConfig, "novelty": NoveltyConfig,
+                  "prediction_error": PredictionErrorConfig, "ifige": IFIGEConfig, "ogahc": OGAHCConfig}
+        for f, cls in nested.items():
+            if not isinstance(getattr(self, f), cls):
+                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        if not isinstance(self.motivation, str):
+            raise ConfigTypeError(f"{name}.motivation must be a string, got {self.motivation!r}")
+        motivation_base.get(self.motivation)  # raises for an unknown name
+        check_qlearning(self.qlearning, name)  # Python numbers in range (the leaves' own check lets arrays pass)
+        for f in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
+            check_int(name, f, getattr(self, f), lo=1)
+        check_ints(name, "top_resolutions", self.top_resolutions, lo=1, length=MultiValley.obs_dim)
+        if len(self.options.resolutions) != MultiValley.obs_dim:
+            raise ValueError(f"{name}.options.resolutions must hold {MultiValley.obs_dim} integers >= 1 (one per "
+                             f"state dimension), got {self.options.resolutions!r}")
+        check_range(name, "top_init_value", self.top_init_value)
+        if self.total_steps % self.chunk_steps:
+            raise ValueError(f"{name}.total_steps={self.total_steps} must be a multiple of chunk_steps="
+                             f"{self.chunk_steps}")
+        if self.ogahc.period % self.chunk_steps:
+            raise ValueError(
+                f"{name}.chunk_steps={self.chunk_steps} must divide the discovery period ogahc.period="
+                f"{self.ogahc.period} so that options only change between chunks"
+            )
+        if self.chunk_steps % self.window:
+            raise ValueError(f"{name}.window={self.window} must divide chunk_steps={self.chunk_steps}")
+        for f in ("snapshot_steps", "graph_steps"):
+            steps = getattr(self, f)
+            if not isinstance(steps, tuple | list):
+                raise ConfigTypeError(f"{name}.{f} must be a tuple of steps, got {steps!r}")
+            for i, s in enumerate(steps):
+                check_int(name, f"{f}[{i}]", s, lo=1)
+            bad = [s for s in steps if s % self.chunk_steps or s > self.total_steps]
+            if bad:
+                raise ValueError(
+                    f"{name}.{f} must hold multiples of chunk_steps={self.chunk_steps} in (0, total_steps="
+                    f"{self.total_steps}] (what is written happens between chunks), got {bad} in {tuple(steps)!r}; "
+                    f"DevelopmentConfig.for_steps({self.total_steps}, ...) keeps the default steps that fit"
+                )
+        if self.capacity_options < 2:
+            raise ValueError(f"{name}.capacity_options must be >= 2 (slot 0 is the exploration option), got "
+                             f"{self.capacity_options}")
+        try:
+            options.trace_length(self.options, self.qlearning.gamma)  # λγ < 1: the trace must decay
+        except ValueError as e:
+            raise ValueError(f"{name}.options: {e}") from None
+
+    @staticmethod
+    def for_steps(total_steps: int, **kwargs) -> DevelopmentConfig:
+        """A config of `total_steps` steps whose default snapshot and graph steps are kept where they fall within
+        the run (for runs shorter than the default 150 000 steps); other fields as given in `kwargs`."""
+        defaults = {f.name: f.default for f in dataclasses.fields(DevelopmentConfig)}
+        for f in ("snapshot_steps", "graph_steps"):
+            if f not in kwargs and isinstance(total_steps, int):
+                kwargs[f] = tuple(s for s in defaults[f] if s <= total_steps)
+        return DevelopmentConfig(total_steps=total_steps, **kwargs)
+
+    @property
+    def motivation_config(self):
+        return self.novelty if self.motivation == "novelty" else self.prediction_error
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> DevelopmentConfig:
+        return from_dict(DevelopmentConfig, data)
