@@ -142,6 +142,13 @@ def check_choice(cls_name: str, field: str, value: Any, choices) -> None:
     raise ValueError(f"{cls_name}.{field} must be one of {tuple(choices)}, got {value!r}")
 
 
+def check_nested(cls_name: str, config: Any, classes: dict[str, type]) -> None:
+    """Raise ConfigTypeError unless each field of `config` named in `classes` holds an instance of its class."""
+    for f, cls in classes.items():
+        if not isinstance(getattr(config, f), cls):
+            raise ConfigTypeError(f"{cls_name}.{f} must be a {cls.__name__}, got {type(getattr(config, f)).__name__}")
+
+
 def _nested_error(err: Exception, outer: str, field: str, inner: str) -> Exception:
     """`err` of the nested config `inner` (the value of `outer.field`) with the full dotted path in its message."""
     msg = str(err)

@@ -100,14 +100,15 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, Any]) -> None:
     _atomic_write(Path(path), lambda fh: np.savez_compressed(fh, **arrays))
 
 
-def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """All arrays of an npz file (never unpickling); FileFormatError names the file when it cannot be read."""
+def read_npz(path: str | os.PathLike, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of an npz file (never unpickling): all of them, or those of `keys` that it holds (the others are
+    not read). FileFormatError names the file when it cannot be read."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             if not isinstance(data, np.lib.npyio.NpzFile):
                 raise FileFormatError(f"{path}: a single .npy array, not an npz archive")
-            return {k: data[k] for k in data.files}
+            return {k: data[k] for k in data.files if keys is None or k in keys}
     except FileNotFoundError:
         raise FileFormatError(f"{path}: file not found") from None
     except FileFormatError:
@@ -360,14 +361,7 @@ def check_snapshot_of(folder: str | os.PathLike, path: str | os.PathLike) -> Non
     carry none and pass."""
     folder, path = Path(folder), Path(path)
     doc = read_identity(folder)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            raw = data[META_KEY] if isinstance(data, np.lib.npyio.NpzFile) and META_KEY in data.files else None
-    except FileNotFoundError:
-        raise FileFormatError(f"{path}: file not found") from None
-    except (ValueError, zipfile.BadZipFile, EOFError, OSError, KeyError) as e:
-        raise FileFormatError(f"{path}: truncated or corrupted npz file ({type(e).__name__}: {e}); {FIX_FOLDER}") \
-            from None
+    raw = read_npz(path, keys=(META_KEY,)).get(META_KEY)
     meta = _read_meta(path, raw).get("meta") if raw is not None else None
     run = meta.get("run") if isinstance(meta, dict) else None
     if doc is not None and run is not None and run != identity_key(doc):

@@ -13,6 +13,7 @@ from imrl_jax.config import (
     check_choice,
     check_int,
     check_ints,
+    check_nested,
     check_range,
     from_dict,
     to_dict,
@@ -79,9 +80,7 @@ class DevelopmentConfig:
         name = "DevelopmentConfig"
         nested = {"options": OptionConfig, "qlearning": QLearningConfig, "novelty": NoveltyConfig,
                   "prediction_error": PredictionErrorConfig, "ifige": IFIGEConfig, "ogahc": OGAHCConfig}
-        for f, cls in nested.items():
-            if not isinstance(getattr(self, f), cls):
-                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        check_nested(name, self, nested)
         if not isinstance(self.motivation, str):
             raise ConfigTypeError(f"{name}.motivation must be a string, got {self.motivation!r}")
         motivation_base.get(self.motivation)  # raises for an unknown name

@@ -25,7 +25,7 @@ from imrl_jax.agents.protocol import (
     protocol_uniforms,
     record_init,
 )
-from imrl_jax.config import ConfigTypeError, check_int, check_ints, check_range, to_dict
+from imrl_jax.config import check_int, check_ints, check_nested, check_range, to_dict
 from imrl_jax.envs.multivalley import EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, qlearning, traces
@@ -49,9 +49,7 @@ class FlatConfig:
 
     def __post_init__(self):
         name = "FlatConfig"
-        for f, cls in (("protocol", PhaseConfig), ("qlearning", QLearningConfig)):
-            if not isinstance(getattr(self, f), cls):
-                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        check_nested(name, self, {"protocol": PhaseConfig, "qlearning": QLearningConfig})
         check_qlearning(self.qlearning, name)
         check_int(name, "n_tilings", self.n_tilings, lo=1)
         check_range(name, "init_value", self.init_value)

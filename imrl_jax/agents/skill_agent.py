@@ -50,7 +50,7 @@ from imrl_jax.agents.protocol import (
     record_init,
 )
 from imrl_jax.agents.skills import Skills
-from imrl_jax.config import ConfigTypeError, check_bool, check_ints, check_range, to_dict
+from imrl_jax.config import check_bool, check_ints, check_nested, check_range, to_dict
 from imrl_jax.envs.multivalley import EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, options, qlearning, traces
@@ -77,9 +77,7 @@ class TaskConfig:
 
     def __post_init__(self):
         name = "TaskConfig"
-        for f, cls in (("protocol", PhaseConfig), ("options", OptionConfig), ("qlearning", QLearningConfig)):
-            if not isinstance(getattr(self, f), cls):
-                raise ConfigTypeError(f"{name}.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        check_nested(name, self, {"protocol": PhaseConfig, "options": OptionConfig, "qlearning": QLearningConfig})
         check_qlearning(self.qlearning, name)
         check_ints(name, "top_resolutions", self.top_resolutions, lo=1, length=MultiValley.obs_dim)
         if len(self.options.resolutions) != MultiValley.obs_dim:
