@@ -99,3 +99,26 @@ def test_es_evolves_a_linear_policy_toward_a_target_action():
     st = es.init(jax.random.PRNGKey(0), jnp.zeros(linear.n_policy_params(4, 2)), params)
     st, _ = jax.jit(lambda st: jax.lax.scan(gen, st, jax.random.split(jax.random.PRNGKey(1), 80)))(st)
     assert float(st.fitness[0]) > -1e-3 and float(fitness(jnp.zeros(10))) < -0.4
+
+
+def test_normalised_q_step_moves_q_by_lr_times_the_error_and_stays_stable():
+    rng = np.random.default_rng(0)
+    d, n_o = 98, 3
+    w = linear.init_q(n_o, d)
+    s = jnp.asarray(rng.random(d), jnp.float32)
+    y = 5.0
+    q0 = float(linear.q_values(w, s)[1])
+    w1 = linear.q_update_normalized(w, s, 1, y, 0.1)
+    assert float(linear.q_values(w1, s)[1]) - q0 == pytest.approx(0.1 * (y - q0), rel=1e-5)
+    np.testing.assert_array_equal(np.asarray(w1)[[0, 2]], np.asarray(w)[[0, 2]])  # other rows untouched
+    x = np.append(np.asarray(s, np.float64), 1.0)
+    want = np.asarray(w, np.float64)[1] + 0.1 * (y - q0) * x / (x @ x)
+    np.testing.assert_allclose(np.asarray(w1[1]), want, rtol=1e-5, atol=1e-7)
+    # TD-like fitting on random [0, 1] states: plain LMS at lr 0.1 diverges (lr·|x|² ≈ 3 > 2), NLMS does not
+    states = jnp.asarray(rng.random((300, d)), jnp.float32)
+    wp, wn = w, w
+    for t in range(300):
+        wp = linear.q_update(wp, states[t], 0, 1.0, 0.1)
+        wn = linear.q_update_normalized(wn, states[t], 0, 1.0, 0.1)
+    assert not np.all(np.isfinite(np.asarray(wp))) or float(jnp.abs(wp).max()) > 1e6
+    assert float(jnp.abs(linear.q_values(wn, states[0])[0] - 1.0)) < 0.5

@@ -77,3 +77,16 @@ def q_update(w: jax.Array, state: jax.Array, option, target, lr) -> jax.Array:
     """
     optimizer = optax.sgd(lr)
     return q_step(optimizer, optimizer.init(w), w, state, option, target)[0]
+
+
+def q_update_normalized(w: jax.Array, state: jax.Array, option, target, lr, eps: float = 0.0) -> jax.Array:
+    """Normalised LMS (NLMS) step on row `option`: w_o += lr · (y − Q(s, o)) · x / (eps + ‖x‖²), x = (s, 1).
+
+    The step moves Q(s, o) by exactly lr · (y − Q(s, o)) (eps = 0), whatever the size of the state. The plain step
+    (`q_update`) diverges once lr · ‖x‖² > 2: on the octopus's 99 scaled inputs ‖x‖² is about 24–28, so the paper's
+    lr 0.1 gives 2.4–2.8 (docs/octopus.md). ‖x‖² ≥ 1 through the bias, so eps = 0 is safe."""
+    _check(w, state)
+    chex.assert_rank([option, target], 0)
+    x = jnp.concatenate([state, jnp.ones((1,), state.dtype)])
+    delta = target - w[option] @ x
+    return w.at[option].add(lr * delta / (eps + x @ x) * x)
