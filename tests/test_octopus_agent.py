@@ -1,0 +1,97 @@
+"""The octopus skill agent: skill outcomes and pseudo-returns, a tiny developmental period, the task phase."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imrl_jax import files
+from imrl_jax.agents.octopus_config import OctopusDevelopmentConfig, OctopusSkillConfig, OctopusTaskConfig
+from imrl_jax.agents.octopus_development import run_octopus_development, skill_end
+from imrl_jax.graph.ifige import IFIGEConfig
+from imrl_jax.learn import options
+from imrl_jax.motivation.novelty import NoveltyConfig
+
+SK = OctopusSkillConfig()
+
+
+def _table():
+    """Two nodes: cluster 0 at x = 0, cluster 1 at x = 10, cluster 2 at x = -10 (1-D states); skill 1: 0 -> 1."""
+    table, _ = options.build(np.array([[0.0], [10.0], [-10.0]]), np.array([0, 1, 2]), [(0, 1)], None, 4, 4)
+    return table
+
+
+@pytest.mark.parametrize("cluster_next,steps,want", [
+    (1, 3, (options.SUCCESS, -1.0, True, False)),  # leaves into the target cluster: success, −1
+    (2, 3, (options.FAILURE, -100.0, True, False)),  # leaves elsewhere: failure, −100 replacing the −1
+    (0, 9, (options.RUNNING, -1.0, False, False)),  # still in the source cluster
+    (0, 10, (options.RUNNING, -1.0, True, True)),  # interrupted after 10 steps, no failure
+])
+def test_skill_outcome_pseudo_reward_and_interruption(cluster_next, steps, want):
+    out = skill_end(_table(), jnp.int32(1), jnp.int32(cluster_next), jnp.int32(steps), jnp.float32(0.5), SK)
+    assert (int(out[0]), float(out[1]), bool(out[2]), bool(out[3])) == want
+
+
+def test_exploration_option_ends_with_probability_beta_and_earns_nothing():
+    t = _table()
+    for u, ends in ((0.05, True), (0.5, False)):
+        out = skill_end(t, jnp.int32(0), jnp.int32(2), jnp.int32(50), jnp.float32(u), SK)
+        assert (int(out[0]), float(out[1]), bool(out[2]), bool(out[3])) == (options.RUNNING, 0.0, ends, False)
+
+
+def test_fitness_is_the_pseudo_return_of_one_execution():
+    """Three steps in the source cluster, then a failure: −1 −1 −1 −100 = −103; ten steps: interrupted at −10."""
+    t = _table()
+    ret = 0.0
+    for k, c in enumerate([0, 0, 0, 2], start=1):
+        _, r, ended, _ = skill_end(t, jnp.int32(1), jnp.int32(c), jnp.int32(k), jnp.float32(0.5), SK)
+        ret += float(r)
+    assert ret == -103.0 and bool(ended)
+    ret = sum(float(skill_end(t, jnp.int32(1), jnp.int32(0), jnp.int32(k), jnp.float32(0.5), SK)[1])
+              for k in range(1, 11))
+    assert ret == -10.0
+
+
+TINY = OctopusDevelopmentConfig(
+    total_steps=600, chunk_steps=300, discovery_period=300, snapshot_steps=(600,), min_cluster_size=3,
+    capacity_nodes=256, capacity_options=8, skills=OctopusSkillConfig(mu=2, lam=3, n_evals=2),
+    novelty=NoveltyConfig(b=1.0, capacity=64), ifige=IFIGEConfig(alpha=0.25, zeta=1.5),
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("octopus_dev")
+    return run_octopus_development(TINY, [0, 1], out=out, progress=False), out
+
+
+def test_tiny_development_builds_a_skill_table(tiny_run):
+    res, out = tiny_run
+    assert [p["seed"] for p in res["per_seed"]] == [0, 1]
+    assert max(p["n_skills"] for p in res["per_seed"]) >= 1
+    snap = files.load_snapshot(out / "snapshot_600.npz")
+    assert snap.n_seeds == 2 and str(snap["domain"]) == "octopus"
+    valid = snap["table/option_valid"]
+    assert valid.shape == (2, 8) and valid[:, 0].all()
+    for i, p in enumerate(res["per_seed"]):
+        assert valid[i, 1:].sum() == p["n_skills"]
+        assert snap["table/node_valid"][i].sum() == p["n_nodes"]
+        # skills go between clusters that hold nodes
+        src, dst = snap["table/option_src"][i][valid[i]][1:], snap["table/option_dst"][i][valid[i]][1:]
+        held = set(snap["table/node_cluster"][i][snap["table/node_valid"][i]].tolist())
+        assert set(src.tolist()) <= held and set(dst.tolist()) <= held
+    assert snap["option_w"].shape == (2, 8, 297)
+    assert (out / "summary.json").exists() and files.read_identity(out)["kind"] == "octopus_development"
+
+
+def test_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="chunk_steps"):
+        OctopusDevelopmentConfig(chunk_steps=3_000)
+    with pytest.raises(ValueError, match="interrupt_steps"):
+        OctopusSkillConfig(interrupt_steps=0)
+    with pytest.raises(ValueError, match="targets"):
+        OctopusTaskConfig(targets=("D",))
+    with pytest.raises(TypeError):
+        dataclasses.replace(TINY, skills=1)
+    assert OctopusDevelopmentConfig.from_dict(TINY.to_dict()) == TINY
