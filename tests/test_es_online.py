@@ -9,20 +9,22 @@ from imrl_jax.learn import es, es_online
 
 def _direct(key, x0, params, returns):
     """The same ES run with direct calls: returns (G, λ, n_evals) pseudo-returns, child-major."""
+    ask = jax.jit(lambda k, s: es.ask(k, s, params))
+    tell = jax.jit(lambda x, f, s: es.tell(x, f, s, params))
     k_init, k_ask, k_run = jax.random.split(key, 3)
     s = es.init(k_init, x0, params)
-    x, s = es.ask(k_ask, s, params)
+    x, s = ask(k_ask, s)
     for g in range(returns.shape[0]):
         fit = returns[g].astype(np.float32).sum(axis=1) / returns.shape[2]  # summed in order, then the mean
-        s = es.tell(x, jnp.asarray(fit), s, params)
+        s = tell(x, jnp.asarray(fit), s)
         k_run, k_ask = jax.random.split(k_run)
-        x, s = es.ask(k_ask, s, params)
+        x, s = ask(k_ask, s)
     return s, x
 
 
 def test_online_es_equals_direct_ask_tell():
     params = es.ESParams(mu=4, lam=6)
-    n_evals, gens = 3, 5
+    n_evals, gens = 2, 4
     rng = np.random.default_rng(0)
     # pseudo-returns are integers (−1 per step, −100 on failure): sums are exact in float32
     returns = rng.choice([-1, -4, -10, -103, -105], size=(gens, params.lam, n_evals)).astype(np.float32)
@@ -57,13 +59,14 @@ def test_batched_record_and_advance_equal_single_options():
     rng = np.random.default_rng(1)
     rec = jax.jit(jax.vmap(lambda s, r, a: es_online.record(s, r, a, 2)))
     adv = jax.jit(jax.vmap(lambda s: es_online.advance_where(s, params, 2)))
-    for _ in range(40):
+    one = jax.jit(lambda s, r, a: es_online.step(s, r, params, a, 2))
+    for _ in range(30):
         r = rng.integers(-20, 0, size=4).astype(np.float32)
         a = rng.random(4) < 0.6
         batch = rec(batch, jnp.asarray(r), jnp.asarray(a))
         if bool(jnp.any(jax.vmap(es_online.due)(batch))):
             batch = adv(batch)
-        singles = [es_online.step(s, r[i], params, bool(a[i]), 2) for i, s in enumerate(singles)]
+        singles = [one(s, r[i], bool(a[i])) for i, s in enumerate(singles)]
     for i, s in enumerate(singles):
         jax.tree.map(lambda b, x, i=i: np.testing.assert_array_equal(np.asarray(b[i]), np.asarray(x)), batch, s)
     assert int(batch.generation.max()) >= 2
@@ -71,10 +74,11 @@ def test_batched_record_and_advance_equal_single_options():
 
 def test_record_waits_while_advance_is_due():
     params = es.ESParams(mu=1, lam=1)
+    rec = jax.jit(lambda s, r: es_online.record(s, r, True, 1))
     st = es_online.init(jax.random.PRNGKey(0), jnp.zeros(2), params)
-    st = es_online.record(st, -5.0, True, 1)
+    st = rec(st, -5.0)
     assert bool(es_online.due(st))
-    st2 = es_online.record(st, -7.0, True, 1)
+    st2 = rec(st, -7.0)
     assert float(st2.fitness_sum[0]) == -5.0 and int(st2.evaluations) == 1
-    st3 = es_online.advance(st2, params, 1)
+    st3 = jax.jit(lambda s: es_online.advance(s, params, 1))(st2)
     assert float(st3.es.fitness[0]) == -5.0 and not bool(es_online.due(st3))

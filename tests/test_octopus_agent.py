@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -95,3 +96,62 @@ def test_config_refuses_bad_values():
     with pytest.raises(TypeError):
         dataclasses.replace(TINY, skills=1)
     assert OctopusDevelopmentConfig.from_dict(TINY.to_dict()) == TINY
+
+
+def _lanes(out, n_episodes=3, max_steps=15, chunk=40):
+    from imrl_jax.agents.octopus_skill_agent import OctopusSkillAgent, lane_parts
+
+    parts = lane_parts(out / "snapshot_600.npz")
+    agent = OctopusSkillAgent(OctopusTaskConfig(n_episodes=n_episodes, max_steps=max_steps, chunk_steps=chunk),
+                              TINY.skills)
+    return agent, parts
+
+
+def test_task_lanes_batch_equals_single_lanes(tiny_run):
+    """Two different lanes in one batch against each lane alone (a batch of two copies: the same program)."""
+    _, out = tiny_run
+    agent, parts = _lanes(out)
+    spec = [(parts[0], "A", 5), (parts[1], "C", 6)]
+    lanes, tables = agent.init_lanes([p for p, _, _ in spec], [t for _, t, _ in spec], [s for _, _, s in spec])
+    batch = agent.run(lanes, tables)
+    assert np.all(np.asarray(batch.episodes) == 3)
+    for i, (p, t, s) in enumerate(spec):
+        one, tab = agent.init_lanes([p, p], [t, t], [s, s])
+        one = agent.run(one, tab)
+        np.testing.assert_array_equal(np.asarray(one.lengths[0]), np.asarray(batch.lengths[i]))
+        np.testing.assert_array_equal(np.asarray(one.skill_calls[0]), np.asarray(batch.skill_calls[i]))
+        np.testing.assert_allclose(np.asarray(one.returns[0]), np.asarray(batch.returns[i]), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(one.top_w[0]), np.asarray(batch.top_w[i]), rtol=1e-5, atol=1e-7)
+        assert int(one.es.evaluations[0].sum()) == int(batch.es.evaluations[i].sum())
+    # returns: −0.01 per step, +100 instead on the step that reaches the target
+    r, n = np.asarray(batch.returns), np.asarray(batch.lengths)
+    miss = r < 0
+    np.testing.assert_allclose(r[miss], -0.01 * n[miss], rtol=1e-4)
+    assert np.all(n[miss] == 15)
+    np.testing.assert_allclose(r[~miss], 100 - 0.01 * (n[~miss] - 1), rtol=1e-4)
+
+
+def test_greedy_rollout_from_rest(tiny_run):
+    _, out = tiny_run
+    agent, parts = _lanes(out)
+    lanes, tables = agent.init_lanes([parts[0]], ["A"], [0])
+    one = jax.tree.map(lambda x: x[0], lanes)
+    states, opts, hits, new = agent.rollout(one, jax.tree.map(lambda x: x[0], tables), max_steps=12)
+    assert states.pos.shape == (13, 2, 12, 2) and opts.shape == (12,)
+    assert np.all((opts >= 0) & (opts < 8)) and bool(new[0])
+
+
+def test_flat_episode_returns_of_constant_policies():
+    """a = tanh(bias) ≈ (1, 0, 0) held (elongate) reaches A at step 10; a = 0 does not reach C in 15 steps."""
+    from imrl_jax.agents.octopus_flat import OctopusFlatConfig, episode_returns
+    from imrl_jax.envs.octopus import TARGETS, OctopusArm
+
+    env = OctopusArm()
+    th = np.zeros((2, 3, 99), np.float32)
+    th[0, 0, 98] = 20.0  # bias of a1
+    targets = jnp.asarray([TARGETS["A"], TARGETS["C"]], jnp.float32)
+    ret, n = jax.jit(lambda t, g: episode_returns(env, t, g, 15))(jnp.asarray(th.reshape(2, -1)), targets)
+    assert list(np.asarray(n)) == [10, 15]
+    np.testing.assert_allclose(np.asarray(ret), [100 - 0.01 * 9, -0.01 * 15], rtol=1e-5)
+    with pytest.raises(ValueError, match="multiple of lam"):
+        OctopusFlatConfig(n_episodes=50)

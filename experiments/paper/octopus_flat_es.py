@@ -1,7 +1,8 @@
 """The "flat" octopus learner of Fig. 10: one tanh-linear policy over the scaled 98-D state, its 297 weights evolved
 by the paper's (16+40)-ES, on the reaching task for a target (A, B or C). The paper's baseline for the skill agent:
 "a monolithic agent which learns a flat global policy with the same parametrization as the skill policies"
-(§4.2.3). The skill agent itself (octopus developmental period) is not built yet.
+(§4.2.3). The learner lives in `imrl_jax.agents.octopus_flat` (Fig. 10 runs it from experiments/paper/fig10_octopus.py);
+this script keeps its generation-by-generation curves (best parent, mean child).
 
     .venv/bin/python experiments/paper/octopus_flat_es.py [--targets A B C] [--generations 40] [--max-steps 200]
         [--seeds 0 1 2] [--out results/octopus_flat_es] [--quick]
@@ -33,40 +34,22 @@ from tqdm import tqdm  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from imrl_jax.agents import octopus_flat  # noqa: E402
 from imrl_jax.analysis.results import mean_sem  # noqa: E402
 from imrl_jax.envs.octopus import TARGETS, OctopusArm  # noqa: E402
-from imrl_jax.envs.scaling import scale  # noqa: E402
 from imrl_jax.files import write_json  # noqa: E402
 from imrl_jax.learn import es, linear  # noqa: E402
-
-
-def episode_return(env: OctopusArm, params, theta: jax.Array, max_steps: int) -> tuple[jax.Array, jax.Array]:
-    """Return and length of one episode of the tanh-linear policy `theta` from the rest state (fixed-length scan;
-    steps after the end are masked)."""
-    _, st = env.reset(jax.random.PRNGKey(0), params)
-
-    def body(c, _):
-        st, ret, done, n = c
-        a = linear.policy(theta, scale(env.get_obs(st), env.bounds))
-        _, st2, r, term, trunc, _ = env.step(jax.random.PRNGKey(0), st, a, params)
-        st = jax.tree.map(lambda new, old: jnp.where(done, old, new), st2, st)
-        ret = ret + jnp.where(done, 0.0, r)
-        n = n + (~done).astype(jnp.int32)
-        return (st, ret, done | term | trunc, n), None
-
-    (_, ret, _, n), _ = jax.lax.scan(body, (st, jnp.float32(0.0), jnp.asarray(False), jnp.int32(0)), None,
-                                     length=max_steps)
-    return ret, n
 
 
 def run_target(env, name, args, esp, n_params, ax) -> dict:
     """Evolve the flat policy for target `name` on every seed at once (vmapped); plot and return its curves."""
     params = env.task_params(name).replace(max_steps_in_episode=args.max_steps)
-    # One flat vmap over seeds x children (the integrator batches arms; a nested vmap was ~30x slower).
-    flat_eval = jax.jit(jax.vmap(lambda th, p: episode_return(env, p, th, args.max_steps), in_axes=(0, None)))
+    # One flat batch of arms over seeds x children (the integrator batches arms; a nested vmap was ~30x slower).
+    flat_eval = jax.jit(lambda th, tg: octopus_flat.episode_returns(env, th, tg, args.max_steps))
 
     def evaluate(x):
-        ret, n = flat_eval(x.reshape(-1, x.shape[-1]), params)
+        th = x.reshape(-1, x.shape[-1])
+        ret, n = flat_eval(th, jnp.broadcast_to(jnp.asarray(params.target, jnp.float32), (th.shape[0], 2)))
         return ret.reshape(x.shape[:2]), n.reshape(x.shape[:2])
 
     ask = jax.jit(jax.vmap(lambda k, st: es.ask(k, st, esp)))
