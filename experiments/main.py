@@ -8,6 +8,7 @@ Default: 4 seeds × 60 000 steps (a few minutes on 2 CPU cores). Writes to resul
     run/               config.json, metrics.npz and agent snapshots (for the task phase)
 
     python experiments/main.py [--seeds 4] [--steps 60000] [--motivation novelty] [--out results/main]
+        [--executor local|ray] [--ray-address HOST:PORT] [--processes N]
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from imrl_jax import files  # noqa: E402
 from imrl_jax.agents.development import DevelopmentConfig, chunk_rate  # noqa: E402
 from imrl_jax.analysis import figures  # noqa: E402
 from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
-from imrl_jax.runtime.cores import processes_for  # noqa: E402
+from imrl_jax.runtime import executor as EX  # noqa: E402
 from imrl_jax.runtime.development import develop  # noqa: E402
 
 
@@ -39,8 +40,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=60_000)
     ap.add_argument("--motivation", default="novelty", choices=["novelty", "prediction_error"])
     ap.add_argument("--out", default="results/main")
-    ap.add_argument("--processes", type=int, default=None,
-                    help="split the seeds over this many processes (default: one per CPU core)")
+    EX.add_arguments(ap)
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.steps < 1 or (args.processes is not None and args.processes < 1):
         ap.error(f"--seeds, --steps and --processes must be >= 1, got {args.seeds}, {args.steps}, {args.processes}")
@@ -65,8 +65,9 @@ def main(argv=None):
     plt.imsave(out / "domain.png", env.render(size=(5, 5)))
 
     print(f"developmental period: {args.seeds} seeds × {steps} steps, motivation {args.motivation}")
-    processes = args.processes or processes_for(args.seeds)
-    res = develop(cfg, seeds=range(args.seeds), out=out / "run", processes=processes)
+    with EX.from_arguments(ap, args) as ex:  # an unknown backend or unreachable Ray address stops here
+        res = develop(cfg, seeds=range(args.seeds), out=out / "run", executor=ex)
+        processes = min(ex.workers, args.seeds)
 
     figures.plot_success({args.motivation: res}, out / "success.png")
     figures.plot_explore({args.motivation: res}, out / "explore.png")

@@ -589,9 +589,9 @@ def _alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
-    try:  # a zombie (dead, not yet reaped by its parent) writes nothing more
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
+    try:  # a zombie child of this process (dead, not yet reaped) writes nothing more; looked at, not reaped
+        return os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is None
+    except (ChildProcessError, OSError, AttributeError):  # not a child: it runs, as far as this process can tell
         return True
 
 

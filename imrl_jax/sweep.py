@@ -12,7 +12,8 @@ configs:
     motivation = ["novelty", "prediction_error"]
     "ogahc.psi" = [-0.075, -0.05]
 
-Every config runs its seeds vmapped in one call and writes `<out>/<experiment>/<config-hash>-s<first>-<last>x<n>/`
+Every config runs its seeds vmapped (with an executor, its seed groups and every other config's side by side on the
+executor's workers: `run_sweep(..., executor="ray")`) and writes `<out>/<experiment>/<config-hash>-s<first>-<last>x<n>/`
 (named by config and seeds; its run.json holds both). A config whose folder already holds its metrics file is
 skipped, so a sweep that was interrupted and started again loses nothing that had finished (files are written
 atomically: a killed run never leaves a file that looks finished); the same sweep with other seeds writes other
@@ -117,12 +118,17 @@ def run_sweep(
     out: str | Path,
     experiments: dict[str, tuple[Callable[[dict], Any], Callable[..., Any]]] | None = None,
     progress: bool = True,
+    executor: Any = None,
 ) -> list[Path]:
     """Run every config of `spec` not finished yet; returns the config folders in grid order.
 
     experiments maps a name to (make_config(dict) -> config, run(config, seeds, out=folder));
     default: `default_experiments()`. progress: log each config's start and end (INFO, the module logger).
+    executor: a `runtime.executor.Executor` or its name ("local", "ray"): the development configs' seed groups
+    all go to it at once (`runtime.development.develop_all`), so the configs run side by side on its workers;
+    results are the same as one after another. Without it each config runs in turn (`default_experiments`).
     """
+    experiments_given = experiments is not None
     experiments = experiments if experiments is not None else default_experiments()
     name = spec["experiment"]
     if name not in experiments:
@@ -135,11 +141,35 @@ def run_sweep(
     folders = [Path(out) / name / sweep_folder_name(cfg, seeds) for cfg in configs]
     finished = [files.check_identity(f, files.RunIdentity(name, cfg, seeds)) and files.is_finished(f)
                 for cfg, f in zip(configs, folders, strict=True)]
-    for i, (cfg, folder) in enumerate(zip(configs, folders, strict=True)):
-        if finished[i]:
+    for i, folder in enumerate(folders):
+        if finished[i] and progress:
+            log.info("[sweep] %d/%d %s: finished earlier, skipped", i + 1, len(configs), folder.name)
+    todo = [i for i in range(len(configs)) if not finished[i]]
+    if executor is not None and name == "development" and not experiments_given:
+        from imrl_jax.runtime.development import develop_all
+        from imrl_jax.runtime.executor import Executor, make_executor
+
+        for i in todo:
+            files.claim(folders[i], files.RunIdentity(name, configs[i], seeds))
+        ex = make_executor(executor)
+        t0 = time.perf_counter()
+
+        def done(j: int, _res) -> None:
             if progress:
-                log.info("[sweep] %d/%d %s: finished earlier, skipped", i + 1, len(configs), folder.name)
-            continue
+                i = todo[j]
+                log.info("[sweep] %d/%d %s: done at %.1f s", i + 1, len(configs), folders[i].name,
+                         time.perf_counter() - t0)
+
+        if progress and todo:
+            log.info("[sweep] %d configs x %d seeds on %d %s workers", len(todo), len(seeds), ex.workers, ex.name)
+        try:
+            develop_all([(configs[i], seeds, folders[i]) for i in todo], ex, progress=False, on_done=done)
+        finally:
+            if not isinstance(executor, Executor):
+                ex.close()
+        return folders
+    for i in todo:
+        cfg, folder = configs[i], folders[i]
         if progress:
             log.info("[sweep] %d/%d %s: running %d seeds", i + 1, len(configs), folder.name, len(seeds))
         files.claim(folder, files.RunIdentity(name, cfg, seeds))

@@ -26,6 +26,7 @@ from imrl_jax.agents.development import DevelopmentConfig, OGAHCConfig, load_res
 from imrl_jax.config import config_hash
 from imrl_jax.envs.multivalley import EnvParams
 from imrl_jax.runtime import development as RD
+from imrl_jax.runtime import executor as EX
 from imrl_jax.runtime import lane_pool as LP
 from imrl_jax.runtime import lanes as L
 from imrl_jax.runtime import tasks as RT
@@ -84,7 +85,7 @@ def no_compute(monkeypatch):
 
     monkeypatch.setattr(D.DevelopmentAgent, "run_chunk", computed)
     monkeypatch.setattr(L.Chunk, "__call__", computed)
-    monkeypatch.setattr(RD, "map_on_cores", computed)
+    monkeypatch.setattr(EX.LocalExecutor, "submit", computed)
     monkeypatch.setattr(FIG7, "run_or_load", computed)
     monkeypatch.setattr(MAIN, "develop", computed)
     monkeypatch.setattr(FIG5, "run_or_load", computed)
@@ -322,10 +323,11 @@ def test_a_damaged_snapshot_or_checkpoint_is_refused_naming_its_path(tmp_path, t
         _damage(bad, how)
         call = lambda: RT.run_flat(FLAT, [0], progress=False, checkpoint=bad)  # noqa: E731
     elif what == "pool checkpoint":
-        bad = tmp_path / "pool_123_abc.npz"
+        bad = tmp_path / "pool_checkpoint.npz"
         files.write_checkpoint(bad, {"x": 1}, {"lanes": []})
         _damage(bad, how)
-        call = lambda: LP.resume_items(tmp_path)  # noqa: E731
+        call = lambda: LP.run_pool(SK, [], S.Capacity(8, 2, 2, 4), EX.InlineExecutor(), progress=False,  # noqa: E731
+                                   checkpoint=bad)
     else:
         folder = tmp_path / "setting"
         LP.claim_setting(SK, [0], folder, skills="3" * 40)

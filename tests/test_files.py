@@ -129,12 +129,16 @@ def test_a_pickle_where_an_old_checkpoint_used_to_be_is_never_loaded(tmp_path, c
 
 
 def test_the_lane_pool_never_loads_pickles_left_in_its_folder(tmp_path):
+    from imrl_jax.agents.skill_agent import TaskConfig
+    from imrl_jax.agents.skills import Capacity
+    from imrl_jax.runtime.executor import InlineExecutor
+
     marker = tmp_path / "unpickled"
-    _pickle_trap(tmp_path / "pool_old.pkl", marker)  # an earlier version's pool checkpoint: not a resume item
-    assert lane_pool.resume_items(tmp_path) == ([], set())
-    _pickle_trap(tmp_path / "pool_new.npz", marker)
-    with pytest.raises(files.FileFormatError, match="pool_new.npz"):
-        lane_pool.resume_items(tmp_path)
+    _pickle_trap(tmp_path / "pool_old.pkl", marker)  # an earlier version's pool checkpoint: never read
+    _pickle_trap(tmp_path / "pool_checkpoint.npz", marker)
+    with pytest.raises(files.FileFormatError, match="pool_checkpoint.npz"):
+        lane_pool.run_pool(TaskConfig(), [], Capacity(8, 2, 2, 4), InlineExecutor(), progress=False,
+                           checkpoint=tmp_path / "pool_checkpoint.npz")
     assert not marker.exists()
 
 

@@ -1,8 +1,7 @@
 """The lane pool (imrl_jax.runtime.lane_pool): a lane's numbers do not depend on its batch's capacities, and a pool
-of settings gives each setting what it gives alone, also after an interruption."""
-
-import logging
-import time
+of settings gives each setting what it gives alone, with copies in its rows, after an interruption, and with the
+end of a run shared over the workers (through an in-process executor; tests/test_executor.py runs it on local
+processes and on Ray)."""
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +16,7 @@ from imrl_jax.agents import skill_agent as SA
 from imrl_jax.agents import skills as S
 from imrl_jax.envs.multivalley import EnvParams
 from imrl_jax.learn import qlearning as ql
+from imrl_jax.runtime import executor as EX
 from imrl_jax.runtime import lane_pool as P
 from imrl_jax.runtime import lanes as L
 from imrl_jax.runtime import tasks as RT
@@ -103,15 +103,22 @@ def test_a_lane_without_skills_gives_the_same_numbers_with_one_option_slot():
 CFG = replace(SMALL, n_episodes=4, chunk_steps=300)
 
 
-def _settings(tmp_path):
-    """Two settings of other option capacities and lane counts, as snapshot files."""
+def pool_settings(tmp_path):
+    """Two settings of other option capacities and lane counts, as snapshot files: (snapshots, seeds, lane items,
+    one capacity for both)."""
     snaps = {"a": handmade_snapshot(3, n_options=12), "b": handmade_snapshot(2, n_options=6, skills=ADJACENT[:4])}
     seeds = {"a": [0, 1, 2], "b": [5, 6]}
+    tmp_path.mkdir(parents=True, exist_ok=True)
     for k, v in snaps.items():
         R.write_npz(tmp_path / f"{k}.npz", v)
     items = [it for k in snaps for it in P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k)]
     parts = [S.skills_from_snapshot(snaps[k], i, CFG) for k in snaps for i in range(len(seeds[k]))]
-    cap = S.skills_capacity(parts)
+    return snaps, seeds, items, S.skills_capacity(parts)
+
+
+def _settings(tmp_path):
+    """`pool_settings` and each setting's records run alone."""
+    snaps, seeds, items, cap = pool_settings(tmp_path)
     alone = {}
     for k in snaps:  # each setting alone, at the pool's option capacity (its numbers do not depend on it)
         sk = S.stack_skills([S.skills_from_snapshot(snaps[k], i, CFG) for i in range(len(seeds[k]))],
@@ -135,21 +142,20 @@ def _check(tmp_path, alone, seeds):
 
 
 def test_the_pool_gives_each_setting_what_it_gives_alone(tmp_path):
-
     items, cap, alone, seeds = _settings(tmp_path)
     assert cap.options == 9  # the settings' own capacities differ (9 and 5): the pool holds both
     fcfg = flat_config(n_episodes=3, chunk_steps=300, env=CFG.protocol.env)
-    flat = {"kind": "flat", "label": "flat", "seeds": [0, 1], "folder": str(tmp_path / "flat")}
-    queue = P.WorkQueue.create(tmp_path, [*items[:2], flat, *items[2:]], cap)
-    written = P.run_pool(CFG, queue, batch=2, progress=False, flat_config=fcfg)
+    written = P.run_pool(CFG, items, cap, EX.InlineExecutor(), batch=2, progress=False,
+                         flat=(fcfg, [0, 1], tmp_path / "flat"))
     assert sorted(written) == sorted([str(tmp_path / "flat"), *(str(tmp_path / it["label"] / f"lane_{it['index']}.npz")
                                                                 for it in items)])
     _check(tmp_path, alone, seeds)
     ref = RT.run_flat(fcfg, [0, 1], progress=False)
     np.testing.assert_array_equal(PR.load_task_results(tmp_path / "flat").steps_per_episode, ref.steps_per_episode)
-    assert queue.claim() is None
     with pytest.raises(ValueError, match="batch"):
-        P.run_pool(CFG, queue, batch=0)
+        P.run_pool(CFG, items, cap, EX.InlineExecutor(), batch=0)
+    with pytest.raises(ValueError, match="no capacity for the lane groups"):
+        P.run_pool(CFG, [{**items[0], "group": P.FEW}], cap, EX.InlineExecutor())
 
 
 def test_batch_rows_keeps_copies_where_they_cost_less_than_a_compile():
@@ -161,18 +167,31 @@ def test_batch_rows_keeps_copies_where_they_cost_less_than_a_compile():
     assert P.batch_rows(3, 0, 1e6, 1e-6, False, 6.0) == 3  # the first batch
 
 
-def test_a_batch_that_keeps_copies_of_a_lane_gives_each_setting_what_it_gives_alone(tmp_path, monkeypatch, caplog):
+def _spy_rows(monkeypatch) -> list[int]:
+    real, rows = L.Chunk.__call__, []
+
+    def spy(self, st, consts, **kw):
+        rows.append(int(st.record.count.shape[0]))
+        return real(self, st, consts, **kw)
+
+    monkeypatch.setattr(L.Chunk, "__call__", spy)
+    return rows
+
+
+def test_a_batch_that_keeps_copies_of_a_lane_gives_each_setting_what_it_gives_alone(tmp_path, monkeypatch):
     # A compile that costs more than any copy: every batch that loses a lane keeps its rows, with copies.
     monkeypatch.setattr(P, "COMPILE_S", 1e9)
-    caplog.set_level(logging.INFO, logger="imrl_jax.runtime.lane_pool")
     items, cap, alone, seeds = _settings(tmp_path)
-    queue = P.WorkQueue.create(tmp_path, items, cap)
-    P.run_pool(CFG, queue, batch=3, progress=True)
+    rows = _spy_rows(monkeypatch)
+    P.run_pool(CFG, items, cap, EX.InlineExecutor(), batch=3, progress=False)
     _check(tmp_path, alone, seeds)
-    assert "(+1 copies)" in caplog.text
+    # 3 lanes, then the 2 left in a segment of their own, padded to the size compiled: every batch has 3 rows
+    assert set(rows) == {3}
 
 
 def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
+    """Interrupted in its 6th chunk (one chunk per segment, a checkpoint after each): the same call goes on with
+    the lanes started before, reruns no finished lane, and gives each setting what it gives alone."""
     items, cap, alone, seeds = _settings(tmp_path)
     real, calls = L.Chunk.__call__, []
 
@@ -183,84 +202,42 @@ def test_an_interrupted_pool_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
         return real(self, st, consts, **kw)
 
     monkeypatch.setattr(L.Chunk, "__call__", dying)
-    ckpt = tmp_path / "pool_first.npz"
-    with pytest.raises(KeyboardInterrupt):
-        P.run_pool(CFG, P.WorkQueue.create(tmp_path, items, cap), batch=2, progress=False, checkpoint=ckpt,
-                   checkpoint_every_s=0.0)
+    ckpt = tmp_path / "pool_checkpoint.npz"
+    kw = {"batch": 2, "progress": False, "checkpoint": ckpt, "checkpoint_every_s": 0.0, "segment_s": 0.0,
+          "end_segment_s": 0.0}
+    with pytest.raises(EX.ExecutorError, match="lane segment.*KeyboardInterrupt"):
+        P.run_pool(CFG, items, cap, EX.InlineExecutor(), **kw)
     monkeypatch.setattr(L.Chunk, "__call__", real)
-    (tmp_path / "other").mkdir()
-    (tmp_path / "other" / "pool_copy.npz").write_bytes(ckpt.read_bytes())
-    resume, held = P.resume_items(tmp_path)
-    assert resume == [{"kind": "resume", "file": str(ckpt)}] and held
-    assert list(tmp_path.glob("*/lane_*.npz"))  # lanes finished before the interruption are kept
-    rest = [it for k in ("a", "b") for it in P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k)
-            if (k, it["index"]) not in held]
-    assert len(rest) + len(held) < len(items)
+    done_before = sorted(str(p) for p in tmp_path.glob("*/lane_*.npz"))
+    assert ckpt.exists() and done_before  # lanes finished before the interruption are kept
     with pytest.raises(FileNotFoundError, match="no results"):
         P.collect(CFG, "a", seeds["a"], tmp_path / "a")
-    queue = P.WorkQueue.create(tmp_path, [*resume, *rest], cap)
-    P.run_pool(CFG, queue, batch=2, progress=False, checkpoint=tmp_path / "pool_second.npz")
+    rest = [it for k in ("a", "b") for it in P.lane_items(k, tmp_path / f"{k}.npz", seeds[k], tmp_path / k)]
+    assert len(rest) + len(done_before) == len(items)
+    written = P.run_pool(CFG, rest, cap, EX.InlineExecutor(), **kw)
+    assert not set(written) & set(done_before)  # no finished lane ran again
     _check(tmp_path, alone, seeds)
-    assert not list(tmp_path.glob("pool_*.npz"))  # the checkpoints are gone once their settings are written
+    assert not ckpt.exists()  # the checkpoint is gone once its lanes are written
     # a pool of another config refuses the checkpoint
-    other, _ = P.resume_items(tmp_path / "other")
+    ckpt.write_bytes(b"")
+    R.write_checkpoint(ckpt, P._signature(CFG, {"": cap}), {"lanes": []}, tree=[])
     with pytest.raises(ValueError, match="another run"):
-        P.run_pool(replace(CFG, n_episodes=5), P.WorkQueue.create(tmp_path / "other", other, cap),
-                   progress=False)
+        P.run_pool(replace(CFG, n_episodes=5), rest, cap, EX.InlineExecutor(), checkpoint=ckpt, progress=False)
 
 
-def test_a_worker_left_without_lanes_takes_half_of_the_other_workers_batch(tmp_path, monkeypatch):
-    """Two workers (threads of this process) on one queue: A claims every lane; B, finding the queue empty, waits
-    until A hands half its batch over, runs those lanes, and each setting still gives what it gives alone."""
-    import threading
-
+def test_the_end_of_a_run_is_shared_over_the_workers(tmp_path):
+    """Two workers: each call takes the unfinished lanes' even share (not a full batch for the first worker and
+    nothing for the second), and once no lane waits the segments are short, so the last lanes are shared out
+    again; every setting still gives what it gives alone."""
     items, cap, alone, seeds = _settings(tmp_path)
-    queue = P.WorkQueue.create(tmp_path, items, cap)
-    real, chunks = L.Chunk.__call__, {"A": 0}
-
-    def slow_a(self, st, consts, **kw):  # A's second chunk waits until B asks for lanes
-        if threading.current_thread().name == "A":
-            chunks["A"] += 1
-            for _ in range(600):
-                if chunks["A"] != 2 or queue.wanted():
-                    break
-                time.sleep(0.05)
-        return real(self, st, consts, **kw)
-
-    monkeypatch.setattr(L.Chunk, "__call__", slow_a)
-    monkeypatch.setattr(P, "HAND_OVER_POLL_S", 0.0)
-    written = {}
-    a = threading.Thread(target=lambda: written.setdefault("A", P.run_pool(
-        CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_A.npz", label="A")), name="A")
-    a.start()
-    for _ in range(600):  # until A holds every lane
-        if not R.read_json(tmp_path / P.WorkQueue.FILE)["items"]:
-            break
-        time.sleep(0.05)
-    written["B"] = P.run_pool(CFG, queue, batch=len(items), progress=False, checkpoint=tmp_path / "pool_B.npz",
-                              label="B")
-    a.join()
-    n = len(items)
-    # B ran the half A handed over (and perhaps, once done with it, a part of what A had left)
-    assert len(written["B"]) >= n // 2 and len(written["A"]) >= 1 and len(written["A"]) + len(written["B"]) == n
+    ex = EX.InlineExecutor(workers=2)
+    P.run_pool(CFG, items, cap, ex, batch=len(items), progress=False, segment_s=30.0, end_segment_s=0.0)
+    # every worker's share fits one batch: the end of the run from the start
+    segments = [(len(args[2]), len(args[3]), args[4]) for fn, args, _ in ex.calls if fn is P.run_segment]
+    assert segments[:2] == [(3, 0, 0.0), (2, 0, 0.0)]  # 5 lanes: 3 and 2 (an even share), no spares, short
+    # after each short segment the lanes are shared out again: never more than half (rounded up) in one call
+    assert len(segments) > 2 and all(n <= 3 for n, _, _ in segments)
     _check(tmp_path, alone, seeds)
-    assert not list(tmp_path.glob("pool_*.npz"))  # hand-over file and checkpoints gone
-    data = R.read_json(tmp_path / P.WorkQueue.FILE)
-    assert data["workers"] == {} and data["wanted"] == [] and data["items"] == []
-    # Alone, a worker with nothing to run does not wait.
-    t = time.perf_counter()
-    assert P.run_pool(CFG, queue, batch=2, progress=False) == [] and time.perf_counter() - t < 5
-
-
-def test_the_queue_hands_out_each_item_once_and_resume_items_only_when_asked(tmp_path):
-    cap = S.Capacity(64, 9, 4, 8)
-    items = [{"kind": "resume", "file": "x.npz"}, {"kind": "setting", "label": "a"}, {"kind": "flat", "label": "f"}]
-    one, two = P.WorkQueue.create(tmp_path, items, cap), P.WorkQueue(tmp_path)
-    assert two.capacity == cap
-    assert one.claim(resume_ok=False)["label"] == "a"
-    assert two.claim()["kind"] == "resume"
-    assert one.claim()["label"] == "f"
-    assert one.claim() is None and two.claim() is None
 
 
 def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, monkeypatch):
@@ -288,7 +265,7 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
         st, _, _ = L.run_lanes(L.chunk_for(agent), st, sk, p.n_episodes, p.chunk_steps, p.step_cap, False, k)
         alone[k] = PR.records_to_arrays(st.record)
     with pytest.raises(ValueError, match="no capacity for the lane groups"):
-        P.WorkQueue.create(tmp_path / "bad", items, {P.MANY: caps[P.MANY]})
+        P.run_pool(CFG, items, {P.MANY: caps[P.MANY]}, EX.InlineExecutor())
 
     real, calls = L.Chunk.__call__, []
 
@@ -299,9 +276,7 @@ def test_lanes_with_few_skills_batch_apart_with_their_own_capacity(tmp_path, mon
         return real(self, st, consts, **kw)
 
     monkeypatch.setattr(L.Chunk, "__call__", spy)
-    queue = P.WorkQueue.create(tmp_path, items, caps)
-    assert queue.capacities == caps and queue.capacity.options == caps[P.MANY].options
-    P.run_pool(CFG, queue, batch=2, progress=False)
+    P.run_pool(CFG, items, caps, EX.InlineExecutor(), batch=2, progress=False)
     # Without groups the first batch would have taken a lane of "two" beside the one of "many".
     assert {(P.FEW, P.FEW), (P.MANY,), (P.NONE,)} <= {g for _, g in calls}
     for options, g in calls:

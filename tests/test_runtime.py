@@ -1,23 +1,20 @@
-"""imrl_jax.runtime: the single-threaded XLA switch refuses a live backend and restores the thread's affinity;
-map_on_cores pins one process per core, queues calls beyond the cores and reports a worker's failure."""
+"""imrl_jax.runtime: the single-threaded XLA switch restores the thread's affinity; the local executor pins one
+process per core, queues calls beyond its workers, and reports a failed call or a dead worker naming the call
+(tests/test_executor.py: the same on Ray, bit-identical sweeps and lane pools on both)."""
 
 import os
 import subprocess
 import sys
+import time
 
-import jax
 import pytest
 
-from imrl_jax.runtime import cpu_cores, map_on_cores, single_threaded_xla
+from imrl_jax.runtime import executor as EX
+from imrl_jax.runtime import single_threaded_xla
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
 
 
-def test_refuses_once_the_backend_exists():
-    jax.devices()  # the test process has a backend
-    with pytest.raises(RuntimeError, match="before JAX creates its backend"):
-        single_threaded_xla()
-
-
-@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
 def test_fresh_process_gets_a_backend_and_its_affinity_back():
     code = ("import os; before = os.sched_getaffinity(0); from imrl_jax.runtime import single_threaded_xla; "
             "single_threaded_xla(); import jax, jax.numpy as jnp; "
@@ -26,28 +23,30 @@ def test_fresh_process_gets_a_backend_and_its_affinity_back():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["True", "6.0"]
+    before = os.sched_getaffinity(0)
+    single_threaded_xla()  # the test process has a backend: nothing changes, its affinity stays
+    assert os.sched_getaffinity(0) == before
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
-def test_map_on_cores_pins_each_process_to_its_own_core():
-    cores = cpu_cores()[:2]
-    got = map_on_cores(os.sched_getaffinity, [((0,), {})] * len(cores))
-    assert got == [{c} for c in cores]
+def _affinity(_):
+    return sorted(os.sched_getaffinity(0))
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
-def test_map_on_cores_raises_a_workers_error():
-    with pytest.raises(RuntimeError, match=r"worker 0 \(core \d+\) failed:\nValueError: invalid literal"):
-        map_on_cores(int, [(("x",), {})])
-    # A failure in a queued call is reported too, with its index.
-    with pytest.raises(RuntimeError, match=r"worker 2 \(core \d+\) failed"):
-        map_on_cores(int, [(("1",), {}), (("2",), {}), (("y",), {})], cores=cpu_cores()[:1])
+def test_local_workers_are_pinned_and_a_failure_or_a_dead_worker_names_its_call():
+    with EX.make_executor("local", workers=2) as ex:
+        assert ex.workers == min(2, len(EX.cpu_cores()))
+        got = ex.map(_affinity, [((i,), {}) for i in range(4)])  # more calls than workers: they queue, in order
+        assert all(len(a) == 1 for a in got)  # each worker on one core of its own: one XLA thread
+        assert {a[0] for a in got} <= set(EX.cpu_cores())
+        assert ex.map(int, [((str(k),), {}) for k in range(5)]) == [0, 1, 2, 3, 4]
+        with pytest.raises(EX.ExecutorError, match=r"seeds 3-4 failed: ValueError: invalid literal"):
+            ex.map(int, [(("x",), {})], labels=["seeds 3-4"])
+        t = time.perf_counter()
+        with pytest.raises(EX.ExecutorError, match=r"lanes a/0, a/1: its worker process died .* retried 1 times"):
+            ex.submit(os._exit, 3, label="lanes a/0, a/1").result()
+        assert time.perf_counter() - t < 60
+        assert ex.map(int, [(("7",), {})]) == [7]  # a fresh pool after the dead worker
     with pytest.raises(ValueError, match="at least one core"):
-        map_on_cores(int, [(("1",), {})], cores=[])
-
-
-@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="Linux only")
-def test_more_calls_than_cores_queue_and_come_back_in_order():
-    core = cpu_cores()[:1]
-    assert map_on_cores(int, [((str(k),), {}) for k in range(4)], cores=core) == [0, 1, 2, 3]
-    assert map_on_cores(os.sched_getaffinity, [((0,), {})] * 3, cores=core) == [set(core)] * 3
+        EX.make_executor("local", cores=[])
+    with pytest.raises(ValueError, match="workers must be a positive int"):
+        EX.make_executor("local", workers=0)

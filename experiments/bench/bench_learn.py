@@ -13,8 +13,9 @@ The memories are filled with random states (the cost does not depend on the valu
 drawn at random among the 32 slots, beforehand, with the states and keys (only the component itself is timed).
 
 --processes P runs P copies side by side, each pinned to a core of its own with one XLA thread and seeds/P of the
-seeds (how the experiments use a multi-core CPU, `imrl_jax.runtime.map_on_cores`), and prints each figure summed
-over the copies (they run the same sequence at the same time, so each copy's timing includes the other's load).
+seeds (how the experiments use a multi-core CPU: the local executor of `imrl_jax.runtime.executor`), and prints each
+figure summed over the copies (they run the same sequence at the same time, so each copy's timing includes the
+other's load).
 """
 
 from __future__ import annotations

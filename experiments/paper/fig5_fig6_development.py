@@ -2,6 +2,7 @@
 
     python experiments/paper/fig5_fig6_development.py           # 10 seeds x 150 000 steps, both motivations
     python experiments/paper/fig5_fig6_development.py --seeds 4 --steps 60000
+    python experiments/paper/fig5_fig6_development.py --executor ray --ray-address head:6379   # on a Ray cluster
 
 Runs (or loads finished runs from results/development/) and writes results/fig5_fig6/{fig5_success.png,
 fig6_explore.png, summary.json}, printing the paper's numbers beside the measured ones.
@@ -21,7 +22,7 @@ from imrl_jax import files
 from imrl_jax.agents.development import DevelopmentConfig
 from imrl_jax.analysis import figures
 from imrl_jax.config import with_overrides
-from imrl_jax.runtime.cores import processes_for
+from imrl_jax.runtime import executor as EX
 from imrl_jax.runtime.development import run_or_load
 
 MOTIVATIONS = ("novelty", "prediction_error")
@@ -35,8 +36,7 @@ def main(argv=None):
     ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
     ap.add_argument("--out", default="results/fig5_fig6")
     ap.add_argument("--runs", default="results/development", help="where the runs are cached")
-    ap.add_argument("--processes", type=int, default=None,
-                    help="split each run's seeds over this many processes (default: one per CPU core)")
+    EX.add_arguments(ap)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a DevelopmentConfig value (dotted, repeatable), e.g. --set options.init_value=0")
     args = ap.parse_args(argv)
@@ -54,10 +54,10 @@ def main(argv=None):
         raise SystemExit(str(e)) from None
     out.mkdir(parents=True, exist_ok=True)
     results = {}
-    for m in tqdm(args.motivations, desc="development", unit="motivation"):
-        cfg = dataclasses.replace(base, motivation=m)
-        results[m] = run_or_load(cfg, range(args.seeds), root=args.runs,
-                                  processes=args.processes or processes_for(args.seeds))
+    with EX.from_arguments(ap, args) as ex:  # an unknown backend or unreachable Ray address stops here
+        for m in tqdm(args.motivations, desc="development", unit="motivation"):
+            cfg = dataclasses.replace(base, motivation=m)
+            results[m] = run_or_load(cfg, range(args.seeds), root=args.runs, executor=ex)
 
     figures.plot_success(results, out / "fig5_success.png")
     figures.plot_explore(results, out / "fig6_explore.png")

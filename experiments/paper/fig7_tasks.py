@@ -15,12 +15,13 @@ skills, and after a timeout a fresh task from rest in its start floor:
 Development snapshots come from imrl_jax.runtime.development.run_or_load (cached under --runs); each task-phase run
 is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
 --out/checkpoint_<settings>.npz (every 5 minutes): the same command started again after an interruption continues
-from there. On a CPU the lanes of every setting run through one batch of --pool-batch lanes per core (--batch
-pool, the default: a finished lane's slot goes to the next lane of the queue, imrl_jax.runtime.lane_pool, and lanes
-with fewer skills than valleys, or none, batch apart; finished lanes are kept in --out/<setting>/lane_<k>.npz and the
-pools' state in --out/pool_*.npz); with --batch setting the settings run side by side, one process per core,
-queueing for the cores longest first (--processes). A setting whose lanes start from the same skills as another's is
-run once. Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured numbers
+from there. The lanes of every setting run through batches of --pool-batch lanes on the executor's workers
+(--batch pool, the default: a finished lane's slot goes to the next lane of the queue, imrl_jax.runtime.lane_pool,
+and lanes with fewer skills than valleys, or none, batch apart; finished lanes are kept in
+--out/<setting>/lane_<k>.npz and the started lanes' states in --out/pool_checkpoint.npz). --executor local (the
+default) runs one process per core; --executor ray the workers of a Ray cluster (--ray-address or RAY_ADDRESS, else
+a local Ray); the numbers are the same. A setting whose lanes start from the same skills as another's is run once.
+Writes --out/fig7_tasks.png and summary.json and prints the paper's statements beside the measured numbers
 (--quick writes to --out if given, else to results/fig7_quick).
 """
 
@@ -45,10 +46,10 @@ from imrl_jax.analysis.fig7 import PAPER, episode_windows, smooth, synthetic_sna
 from imrl_jax.analysis.results import mean_sem
 from imrl_jax.config import with_overrides
 from imrl_jax.envs.multivalley import EnvParams
+from imrl_jax.runtime import executor as EX
 from imrl_jax.runtime import lane_pool as LP
-from imrl_jax.runtime.cores import cpu_cores, map_on_cores, processes_for
 from imrl_jax.runtime.development import run_or_load
-from imrl_jax.runtime.tasks import run_and_save, run_flat, run_tasks_batch
+from imrl_jax.runtime.tasks import run_flat, run_tasks_batch
 
 MOTIVATIONS = ("novelty", "prediction_error")
 DEV_STEPS = (10_000, 30_000, 50_000, 100_000, 150_000)
@@ -92,10 +93,10 @@ def main(argv=None):
     ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
     ap.add_argument("--max-episode-steps", type=int, default=10_000, help="episode cap (paper: 10⁴)")
     ap.add_argument("--smooth", type=int, default=50, help="moving-average width in episodes for the plot")
-    ap.add_argument("--batch", choices=("pool", "setting", "all"), default="pool",
-                    help="pool: every setting's lanes through one full batch per process, a finished lane's slot "
-                         "taken by the next lane (imrl_jax.runtime.lane_pool); setting: the seeds of one setting per "
-                         "call; all: all skill settings in one call")
+    ap.add_argument("--batch", choices=("pool", "all"), default="pool",
+                    help="pool: every setting's lanes through full batches on the executor's workers, a finished "
+                         "lane's slot taken by the next lane (imrl_jax.runtime.lane_pool); all: all skill settings "
+                         "in one vmapped call in this process")
     ap.add_argument("--pool-batch", type=int, default=LP.POOL_BATCH,
                     help=f"lanes per batch with --batch pool (default {LP.POOL_BATCH})")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat agent")
@@ -108,9 +109,7 @@ def main(argv=None):
     ap.add_argument("--flat-set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a FlatConfig value (dotted, repeatable), e.g. --flat-set qlearning.gamma=0.999")
     ap.add_argument("--runs", default="results/development", help="where development runs are cached")
-    ap.add_argument("--processes", type=int, default=None,
-                    help="processes side by side, one per CPU core (default: one per core): each development run's "
-                         "seeds are split over them, and with --batch setting the task-phase settings too")
+    EX.add_arguments(ap)
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 seeds, 30 episodes, 10 000 dev steps")
     ap.add_argument("--bench", type=int, default=0, metavar="STEPS",
                     help="only measure throughput: STEPS steps per lane for 10 and 100 lanes, then exit")
@@ -145,6 +144,15 @@ def main(argv=None):
         raise SystemExit(str(e)) from None
     out.mkdir(parents=True, exist_ok=True)
     files.clean_stray_tmp(out)
+    ex = EX.from_arguments(ap, args)  # an unknown backend or an unreachable Ray address stops here, within seconds
+    try:
+        run_figure(args, out, ex)
+    finally:
+        ex.close()
+
+
+def run_figure(args, out: Path, ex) -> None:
+    """The figure's runs on executor `ex`, its plot and summary."""
     seeds = list(range(args.seeds))
     env = EnvParams(max_steps_in_episode=args.max_episode_steps)
     t_all = time.perf_counter()
@@ -161,8 +169,7 @@ def main(argv=None):
         else:
             cfg = DevelopmentConfig.for_steps(max(dev_steps), motivation=m, snapshot_steps=tuple(dev_steps))
         cfg = with_overrides(cfg, args.dev_set)
-        res = run_or_load(cfg, seeds, root=args.runs,
-                          processes=args.processes or processes_for(len(seeds)))
+        res = run_or_load(cfg, seeds, root=args.runs, executor=ex)
         for d in dev_steps:
             snapshots[(m, d)] = Path(res.folder) / f"snapshot_{d}.npz"
             if not snapshots[(m, d)].exists():
@@ -209,22 +216,11 @@ def main(argv=None):
              for k in order]
     if not args.no_flat and not files.is_finished(out / "flat"):
         items.append((fcfg, None, seeds, "flat", out / "flat", out / "checkpoint_flat.npz"))
-    processes = min(args.processes or processes_for(len(items)), len(items))
-    parallel = args.batch == "setting" and processes > 1
-    timings["processes"] = processes if parallel else 1
+    timings["processes"] = ex.workers if args.batch == "pool" else 1
     if args.batch == "pool" and (to_run or len(items)):
-        processes = args.processes or len(cpu_cores())
-        timings["processes"] = processes
-        run_pool_figure(tcfg, fcfg, [(labels[k], snapshots[k]) for k in order], seeds, out, processes,
+        run_pool_figure(tcfg, fcfg, [(labels[k], snapshots[k]) for k in order], seeds, out, ex,
                         args.pool_batch, flat=not args.no_flat and not files.is_finished(out / "flat"),
                         digests={labels[k]: digests[k] for k in order})
-        for k in to_run:
-            results[labels[k]] = load_same_config(out / labels[k], tcfg, digests[k], seeds)
-        groups = []
-    elif parallel:
-        # One setting per process, each pinned to a core of its own; the settings queue for the cores
-        # (map_on_cores). The flat agent is one of them, and is read back below.
-        map_on_cores(run_and_save, [(([item],), {}) for item in items], cores=cpu_cores()[:processes])
         for k in to_run:
             results[labels[k]] = load_same_config(out / labels[k], tcfg, digests[k], seeds)
         groups = []
@@ -261,19 +257,17 @@ def main(argv=None):
     plot(results, ref, args, out / "fig7_tasks.png")
     print(f"\nwrote {out / 'fig7_tasks.png'} and {out / 'summary.json'}; wall time {timings['total_s']:.0f} s "
           f"(development {timings['development_s']:.0f} s, skills {timings['skills_s']:.0f} s, "
-          f"flat {timings.get('flat_s', 0):.0f} s" + (f"; skills and flat side by side in {processes} processes)"
-                                                       if parallel else ")"))
+          f"flat {timings.get('flat_s', 0):.0f} s; {ex.workers} {ex.name} workers)")
 
 
-def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batch: int, flat: bool,
+def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, executor, batch: int, flat: bool,
                     digests: dict[str, str] | None = None) -> None:
-    """The task phase of `settings` [(label, snapshot)] (and the flat agent) through lane pools, one process per
-    core, all sharing one queue of lanes (in the order of `settings`, flat first of all so that the other processes
-    fill their batches meanwhile) and a compilation cache; each setting is collected into --out/<label>/ once its
-    lanes are done. Lanes with fewer skills than valleys, and lanes without skills, batch apart, with capacities of
-    their own (`lane_pool.lane_group`). Lanes held by the pool checkpoints of an interrupted run go on from there.
-    digests: per setting, the skills digest of its snapshot (part of its folder's identity; each folder is claimed
-    before the queue is made)."""
+    """The task phase of `settings` [(label, snapshot)] (and the flat agent) through the lane pool on `executor`
+    (`lane_pool.run_pool`: the lanes in the order of `settings`, the flat agent a call of its own first), each setting
+    collected into --out/<label>/ once its lanes are done. Lanes with fewer skills than valleys, and lanes without
+    skills, batch apart, with capacities of their own (`lane_pool.lane_group`). The started lanes' states are kept in
+    --out/pool_checkpoint.npz, so the same command after an interruption goes on from there. digests: per setting,
+    the skills digest of its snapshot (part of its folder's identity; each folder is claimed before any lane runs)."""
     import shutil
     import tempfile
 
@@ -293,31 +287,21 @@ def run_pool_figure(tcfg, fcfg, settings, seeds, out: Path, processes: int, batc
     digests = digests or {}
     for lab, _ in settings:
         LP.claim_setting(tcfg, seeds, out / lab, digests.get(lab))
-    resume, held = LP.resume_items(out)
-    items = ([{"kind": "flat", "label": "flat", "seeds": seeds, "folder": str(out / "flat"),
-               "checkpoint": str(out / "checkpoint_flat.npz")}] if flat else [])
-    items = resume + items + [it for lab, snap in settings
-                              for it in LP.lane_items(lab, snap, seeds, out / lab, groups[lab])
-                              if (lab, it["index"]) not in held]
-    print(f"lane pool: {len(items)} items over {processes} processes, batch {batch}, capacities "
+    items = [it for lab, snap in settings for it in LP.lane_items(lab, snap, seeds, out / lab, groups[lab])]
+    print(f"lane pool: {len(items)} lanes over {executor.workers} {executor.name} workers, batch {batch}, capacities "
           + ", ".join(f"{g} ({sum(x == g for v in groups.values() for x in v)} lanes) {tuple(c)}"
-                      for g, c in cap.items())
-          + (f", {len(resume)} pool checkpoints resumed" if resume else ""), flush=True)
-    LP.WorkQueue.create(out, items, cap)
-    if processes > 1:
-        cache = tempfile.mkdtemp(prefix="imrl-jax-fig7-cache-")
-        try:
-            map_on_cores(LP.pool_worker, [((str(out), tcfg, fcfg, batch), {"cache_dir": cache})] * processes,
-                         cores=cpu_cores()[:processes])
-        finally:
-            shutil.rmtree(cache, ignore_errors=True)
-    else:
-        LP.pool_worker(str(out), tcfg, fcfg, batch)
+                      for g, c in cap.items()), flush=True)
+    # One compilation cache for the workers of this machine (same shapes, one compile); on a cluster each machine
+    # makes the folder of this name for its own workers.
+    cache = tempfile.mkdtemp(prefix="imrl-jax-fig7-cache-")
+    try:
+        LP.run_pool(tcfg, items, cap, executor, batch, checkpoint=out / "pool_checkpoint.npz",
+                    flat=(fcfg, seeds, out / "flat") if flat else None, cache_dir=cache)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
     for lab, _ in settings:
         if not files.is_finished(out / lab):
             LP.collect(tcfg, lab, seeds, out / lab, skills=digests.get(lab))
-    for name in (LP.WorkQueue.FILE, LP.WorkQueue.LOCK):  # the queue is empty once the workers are done
-        (out / name).unlink(missing_ok=True)
 
 
 def bench(steps: int, runs: str) -> None:

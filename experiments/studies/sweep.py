@@ -1,6 +1,10 @@
 """Run a grid of configs × seeds from one sweep file; interrupted sweeps resume where they stopped.
 
     python experiments/studies/sweep.py experiments/configs/sweep_example.toml --out results
+    python experiments/studies/sweep.py experiments/configs/sweep_example.toml --executor ray --ray-address head:6379
+
+Every config's seed groups go to the executor at once (`--executor local`, the default: one process per core;
+`ray`: the workers of a Ray cluster), so the configs run side by side; results do not depend on the executor.
 """
 
 from __future__ import annotations
@@ -8,8 +12,8 @@ from __future__ import annotations
 import argparse
 import logging
 
-from imrl_jax.runtime.cores import processes_for
-from imrl_jax.sweep import default_experiments, read_sweep, run_sweep
+from imrl_jax.runtime import executor as EX
+from imrl_jax.sweep import read_sweep, run_sweep
 
 
 def main(argv=None):
@@ -17,12 +21,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sweep", help="sweep file (.toml or .json)")
     ap.add_argument("--out", default="results", help="results root (default: results)")
-    ap.add_argument("--processes", type=int, default=None,
-                    help="split each config's seeds over this many processes (default: one per CPU core)")
+    EX.add_arguments(ap)
     args = ap.parse_args(argv)
-    spec = read_sweep(args.sweep)
-    processes = args.processes or processes_for(len(spec["seeds"]))
-    folders = run_sweep(spec, args.out, experiments=default_experiments(processes))
+    try:
+        spec = read_sweep(args.sweep)
+    except (OSError, ValueError) as e:
+        ap.error(str(e))
+    with EX.from_arguments(ap, args) as ex:
+        folders = run_sweep(spec, args.out, executor=ex)
     for f in folders:
         print(f)
 

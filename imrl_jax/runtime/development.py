@@ -1,15 +1,18 @@
-"""The developmental period on a multi-core CPU, and a cache of finished runs.
+"""The developmental period on many cores or machines, and a cache of finished runs.
 
-`develop` runs `agents.development.run_development` for a list of seeds, split into contiguous groups, one process
-per group, each pinned to a core of its own with single-threaded XLA (`cores.map_on_cores`), and merges the
-groups' results and snapshots: the same numbers as one process (each seed's run does not depend on the others in
-its batch; tested). `run_or_load` keeps finished runs under a folder named by the config's hash and the seeds.
+`develop` runs `agents.development.run_development` for a list of seeds, split into contiguous groups, each a call
+of an executor (`runtime.executor`: local processes pinned one per core with single-threaded XLA, or Ray workers),
+and merges the groups' results and snapshots; `develop_all` does that for several runs at once (a sweep). The
+numbers are those of one process (each seed's run does not depend on the others in its batch; tested).
+`run_or_load` keeps finished runs under a folder named by the config's hash and the seeds.
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import logging
 import shutil
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -29,7 +32,7 @@ from imrl_jax.agents.development import (
     save_results,
 )
 from imrl_jax.config import config_hash
-from imrl_jax.runtime.cores import map_on_cores
+from imrl_jax.runtime.executor import Executor, make_executor
 
 log = logging.getLogger(__name__)
 
@@ -43,51 +46,137 @@ def develop(
     processes: int = 1,
     callback: Callable[[dict[str, Any]], None] | None = None,
     label: str | None = None,
+    executor: Executor | str | None = None,
 ) -> Results:
-    """The developmental period for every seed, as `run_development`, split over `processes` processes
-    (`cores.processes_for(n_seeds)` gives one per core; 1 runs in this process). With `out`, each group runs in
-    out/parts/<seeds>/ (its own checkpoint) and the merged results and snapshots are written to `out`; a group
-    already finished there is reused. Not with `callback` (it runs in this process)."""
+    """The developmental period for every seed, as `run_development`, its seeds split into contiguous groups run
+    by `executor` (an `executor.Executor`, or "local" / "ray"; default: with `processes` > 1 a local executor of
+    that many processes, else this process). With `out` the merged results and snapshots are written to `out`,
+    each finished group kept in out/parts/<seeds>/ until then (a group finished there is not run again). Not with
+    `callback` (it runs in this process)."""
     seeds = [int(s) for s in seeds]
     if not isinstance(processes, int) or isinstance(processes, bool) or processes < 1:
         raise ValueError(f"processes must be a positive int, got {processes!r}")
-    if processes == 1 or len(seeds) <= 1:
+    if executor is None and (processes == 1 or len(seeds) <= 1):
         return run_development(config, seeds, out=out, progress=progress, callback=callback,
                                checkpoint_every=checkpoint_every, label=label)
     if callback is not None:
-        raise ValueError("callback runs in this process: use processes=1 with a callback")
-    processes = min(processes, len(seeds))
+        raise ValueError("callback runs in this process: use processes=1 and no executor with a callback")
+    own = not isinstance(executor, Executor)
+    ex = make_executor(executor or "local", workers=processes if executor in (None, "local") else None)
+    try:
+        return develop_all([(config, seeds, out)], ex, progress=progress, checkpoint_every=checkpoint_every,
+                           label=label)[0]
+    finally:
+        if own:
+            ex.close()
+
+
+def seed_groups(n_seeds: int, workers: int, n_runs: int = 1) -> int:
+    """Groups per run for `n_runs` runs of `n_seeds` seeds each on `workers` workers: enough calls to fill every
+    worker, no more (a group's seeds run vmapped in one call, cheaper per seed than apart)."""
+    return max(1, min(n_seeds, -(-workers // max(1, n_runs))))
+
+
+def develop_all(
+    jobs: Sequence[tuple[DevelopmentConfig, Sequence[int], str | Path | None]],
+    executor: Executor,
+    progress: bool = True,
+    checkpoint_every: int | None = 25_000,
+    label: str | None = None,
+    on_done: Callable[[int, Results], None] | None = None,
+) -> list[Results]:
+    """Several development runs [(config, seeds, out)] at once: every run's seed groups are calls of `executor`
+    (`seed_groups` per run), submitted together in order, so that the runs share the workers. Each run's groups are
+    merged once all of them are back (`merge_results`) and written to its `out` (results and snapshots) by this
+    process; `on_done(index, results)` then. A group finished in out/parts/ earlier is read, not run. Where the
+    workers share this machine's files (`executor.shared_files`) a group runs in its parts folder, where its
+    checkpoint survives an interruption; else in a temporary folder of its worker, and this process writes the
+    group to parts/ once it is back."""
     t0 = time.perf_counter()
-    groups = [[int(x) for x in g] for g in np.array_split(np.asarray(seeds), processes)]
-    folder = Path(out) if out is not None else None
-    if folder is not None:
-        claim_folder(folder, config, seeds)  # before any work: a folder of another run is refused
-    part_dirs = [folder / "parts" / f"s{g[0]}-{g[-1]}x{len(g)}" if folder is not None else None for g in groups]
-    calls = [((config, g, d, progress, checkpoint_every, f"{config.motivation} seeds {g[0]}-{g[-1]}"), {})
-             for g, d in zip(groups, part_dirs, strict=True)]
-    parts = map_on_cores(_run_part, calls)
-    res = merge_results(parts)
-    res.timings["total_s"] = time.perf_counter() - t0
-    if folder is not None:
-        for step in config.snapshot_steps:
-            name = f"snapshot_{step}.npz"
-            if all((d / name).exists() for d in part_dirs):
-                merged = merge_snapshots([files.load_snapshot(d / name) for d in part_dirs])
-                files.save_snapshot(folder / name, merged, step, files.identity_key(files.read_identity(folder)))
-        res.folder = folder
-        save_results(res, folder)
-        shutil.rmtree(folder / "parts", ignore_errors=True)
-        (folder / CHECKPOINT_FILE).unlink(missing_ok=True)  # of an earlier one-process try of this run, now done
-    return res
+    plans = []
+    for config, seeds, out in jobs:
+        seeds = [int(s) for s in seeds]
+        folder = Path(out) if out is not None else None
+        if folder is not None:
+            claim_folder(folder, config, seeds)  # before any work: a folder of another run is refused
+        n_groups = seed_groups(len(seeds), executor.workers, len(jobs))
+        groups = [[int(x) for x in g] for g in np.array_split(np.asarray(seeds), n_groups)]
+        dirs = [folder / "parts" / f"s{g[0]}-{g[-1]}x{len(g)}" if folder is not None else None for g in groups]
+        plans.append((config, seeds, folder, groups, dirs))
+    futures: dict[Any, tuple[int, int]] = {}
+    parts: list[list[Any]] = [[None] * len(p[3]) for p in plans]
+    for j, (config, _, _, groups, dirs) in enumerate(plans):
+        for i, (g, d) in enumerate(zip(groups, dirs, strict=True)):
+            if d is not None and files.is_finished(d):
+                parts[j][i] = (load_results(d, run_identity(config, g)), _snapshots_of(config, d))
+                continue
+            tag = f"{label or config.motivation} seeds {g[0]}-{g[-1]}"
+            scratch = d if executor.shared_files else None
+            f = executor.submit(_run_part, config, g, scratch, progress, checkpoint_every, tag, label=tag)
+            futures[f] = (j, i)
+    out: list[Results | None] = [None] * len(plans)
+
+    def finish(j: int) -> None:
+        config, seeds, folder, groups, dirs = plans[j]
+        res = merge_results([r for r, _ in parts[j]])
+        res.timings["total_s"] = time.perf_counter() - t0
+        if folder is not None:
+            for step in config.snapshot_steps:
+                snaps = [s.get(step) for _, s in parts[j]]
+                if all(s is not None for s in snaps):
+                    files.save_snapshot(folder / f"snapshot_{step}.npz", merge_snapshots(snaps), step,
+                                        files.identity_key(files.read_identity(folder)))
+            res.folder = folder
+            save_results(res, folder)
+            shutil.rmtree(folder / "parts", ignore_errors=True)
+            (folder / CHECKPOINT_FILE).unlink(missing_ok=True)  # of an earlier one-process try of this run, now done
+        out[j] = res
+        if on_done is not None:
+            on_done(j, res)
+
+    for j in range(len(plans)):
+        if all(p is not None for p in parts[j]):
+            finish(j)
+    try:
+        for f in cf.as_completed(list(futures)):
+            j, i = futures[f]
+            res, snaps = f.result()  # ExecutorError names the group
+            d = plans[j][4][i]
+            if d is not None and not executor.shared_files:  # kept here until the run is merged
+                claim_folder(d, plans[j][0], plans[j][3][i])
+                for step, snap in snaps.items():
+                    files.save_snapshot(d / f"snapshot_{step}.npz", snap, step,
+                                        files.identity_key(files.read_identity(d)))
+                save_results(res, d)
+            parts[j][i] = (res, snaps)
+            if all(p is not None for p in parts[j]):
+                finish(j)
+    finally:
+        for f in futures:
+            f.cancel()
+    return out
+
+
+def _snapshots_of(config: DevelopmentConfig, folder: Path) -> dict[int, dict[str, np.ndarray]]:
+    return {step: dict(files.load_snapshot(folder / f"snapshot_{step}.npz")) for step in config.snapshot_steps
+            if (folder / f"snapshot_{step}.npz").exists()}
 
 
 def _run_part(config: DevelopmentConfig, seeds: list[int], out: Path | None, progress: bool,
-              checkpoint_every: int | None, label: str) -> Results:
-    """One group of `develop` (in its worker): reuse a finished part, else run (or resume) it."""
+              checkpoint_every: int | None, label: str) -> tuple[Results, dict[int, dict[str, np.ndarray]]]:
+    """One seed group (in its worker): its results and snapshots as arrays. Runs (or resumes, or reuses) it in
+    `out`; without one, in a temporary folder of this worker, removed afterwards."""
     if out is not None and files.is_finished(out):
-        return load_results(out, run_identity(config, seeds))  # refused where it is another run's
-    return run_development(config, seeds, out=out, progress=progress, checkpoint_every=checkpoint_every,
-                           label=label)
+        return load_results(out, run_identity(config, seeds)), _snapshots_of(config, Path(out))
+    if out is not None:
+        res = run_development(config, seeds, out=out, progress=progress, checkpoint_every=checkpoint_every,
+                              label=label)
+        return res, _snapshots_of(config, Path(out))
+    with tempfile.TemporaryDirectory(prefix="imrl-jax-part-") as tmp:
+        res = run_development(config, seeds, out=Path(tmp) / "run", progress=progress,
+                              checkpoint_every=checkpoint_every, label=label)
+        res.folder = None
+        return res, _snapshots_of(config, Path(tmp) / "run")
 
 
 def merge_results(parts: Sequence[Results]) -> Results:
@@ -138,7 +227,7 @@ def merge_snapshots(parts: Sequence[files.Snapshot]) -> dict[str, np.ndarray]:
 
 
 def run_or_load(config: DevelopmentConfig, seeds: Sequence[int], root: str | Path = "results/development",
-                progress: bool = True, processes: int = 1) -> Results:
+                progress: bool = True, processes: int = 1, executor: Executor | str | None = None) -> Results:
     """Results of (config, seeds) from `root/<config-hash>-s<seeds>/` if finished there, else run and save them.
     A finished folder there is read only where its identity, config.json and metrics.npz are this run's
     (`load_results`); a folder of another run raises FileFormatError naming it, before any work."""
@@ -157,4 +246,4 @@ def run_or_load(config: DevelopmentConfig, seeds: Sequence[int], root: str | Pat
             log.info("[development %s] loaded finished run from %s", config.motivation, folder)
         return res
     claim_folder(folder, config, seeds)
-    return develop(config, seeds, out=folder, progress=progress, processes=processes)
+    return develop(config, seeds, out=folder, progress=progress, processes=processes, executor=executor)

@@ -59,6 +59,20 @@ def chunk_for(agent) -> Chunk:
     return _chunks[agent]
 
 
+def lane_sharding(n_lanes: int):
+    """A function that places a pytree with a leading lane axis across the local devices (a one-axis mesh "lane"),
+    so the jitted chunk runs the lanes of each device on it; identity where there is one device or the lanes do not
+    divide evenly over the devices. A lane's numbers do not depend on the placement (tested with two CPU devices,
+    `XLA_FLAGS=--xla_force_host_platform_device_count=2`)."""
+    devices = jax.local_devices()
+    if len(devices) < 2 or n_lanes % len(devices):
+        return lambda tree: tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("lane",)), PartitionSpec("lane"))
+    return lambda tree: jax.device_put(tree, sharding)
+
+
 def _own_buffers(tree):
     """A copy of `tree` with a buffer of its own per leaf (a chunk that donates its input must not get one array
     twice, as `init` gives s and s_start, nor an array the caller still holds)."""
@@ -108,6 +122,8 @@ def run_lanes(
     active = np.flatnonzero(counts < n_episodes)
     sub, sub_consts = ((_own_buffers(carry), consts) if len(active) == n_lanes
                        else (_take(carry, active), _take(consts, active)))
+    shard = lane_sharding(len(active))  # the lane axis over the devices (identity on one device)
+    sub, sub_consts = shard(sub), shard(sub_consts)
     new_shape = True  # the first chunk of a batch size includes its compile
     while steps < cap and len(active):
         tc = time.perf_counter()
@@ -130,7 +146,8 @@ def run_lanes(
         if done.any():  # finished lanes leave the batch
             carry = _put(carry, active, sub)
             active = active[~done]
-            sub, sub_consts = _take(carry, active), _take(consts, active)
+            shard = lane_sharding(len(active))
+            sub, sub_consts = shard(_take(carry, active)), shard(_take(consts, active))
             new_shape = True
         if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s:
             carry = _put(carry, active, sub)

@@ -3,7 +3,7 @@
 `run_tasks` / `run_tasks_batch` run the skill agent over the skills of development snapshots, `run_flat` the flat
 baseline; both go through `lanes.run_lanes` (lanes leave the batch as they finish, checkpoints) with
 `lanes.Chunk` (the agent's `batch_step` scanned over blocks of variates drawn by number). `run_and_save` runs
-settings one after another in a worker process and writes each one's results folder.
+settings one after another and writes each one's results folder.
 """
 
 from __future__ import annotations
@@ -80,9 +80,8 @@ def run_and_save(items: Sequence[tuple[Any, str | Path | Mapping | None, Sequenc
     checkpoint); a skill setting (TaskConfig) runs as `run_tasks_batch(config, [(snapshot, seeds, seeds)],
     [label], checkpoint=...)`, the flat agent (FlatConfig, snapshot None) as `run_flat`; each is written to
     its folder (`TaskResults.save`, its identity with the skills digest of the snapshot). Every folder is claimed
-    before the first setting runs (`files.claim`: one of another run, or not writable, raises at once). For a
-    worker process of `imrl_jax.runtime.cores.map_on_cores`: the results travel as files, and a finished setting
-    survives an interruption of the others. Returns the folders."""
+    before the first setting runs (`files.claim`: one of another run, or not writable, raises at once). A finished
+    setting survives an interruption of the others. Returns the folders."""
     done, digests = [], []
     for config, snapshot, seeds, _, folder, ckpt in items:  # every folder checked before any setting runs
         seeds = [int(x) for x in seeds]
