@@ -81,15 +81,63 @@ def test_ray_runs_calls_and_reports_a_failure_or_a_dead_worker(ray_ex):
     assert ray_ex.map(int, [(("7",), {}), (("8",), {})]) == [7, 8]  # a new worker in the dead one's place
 
 
-def test_a_sweep_gives_the_same_arrays_on_local_processes_and_on_ray(tmp_path, local_ex, ray_ex):
-    straight = run_sweep(SWEEP, tmp_path / "straight", progress=False)  # one config after another, here
+@pytest.fixture(scope="module")
+def straight_sweep(tmp_path_factory):
+    """The sweep's configs one after another in the test process."""
+    return run_sweep(SWEEP, tmp_path_factory.mktemp("straight"), progress=False)
+
+
+def _assert_same_sweep(got, straight) -> None:
+    assert [f.name for f in got] == [f.name for f in straight]
+    for fa, fb in zip(got, straight, strict=True):
+        assert_same_development(load_results(fa), load_results(fb))
+        assert_same_snapshots(fa, fb, [2_000])
+        assert not (fa / "parts").exists() and not list(fa.glob(".*.tmp"))
+
+
+def test_a_sweep_gives_the_same_arrays_on_local_processes_and_on_ray(tmp_path, local_ex, ray_ex, straight_sweep):
     for name, ex in (("local", local_ex), ("ray", ray_ex)):
-        got = run_sweep(SWEEP, tmp_path / name, progress=False, executor=ex)
-        assert [f.name for f in got] == [f.name for f in straight]
-        for fa, fb in zip(got, straight, strict=True):
-            assert_same_development(load_results(fa), load_results(fb))
-            assert_same_snapshots(fa, fb, [2_000])
-            assert not (fa / "parts").exists()
+        _assert_same_sweep(run_sweep(SWEEP, tmp_path / name, progress=False, executor=ex), straight_sweep)
+
+
+# The child: a sweep's driver on `backend`, killed by SIGKILL at its nth write of a metrics file.
+SWEEP_CHILD = r"""
+import os, signal, sys
+sys.path.insert(0, sys.argv[1])
+from imrl_jax import files
+real, seen = files._atomic_write, []
+def dying(path, write):
+    if path.name == "metrics.npz" and path.parent.parent.name == "development":
+        seen.append(path)
+        if len(seen) == int(sys.argv[4]):
+            files._tmp_name(path).write_bytes(b"PK\x03\x04 half a file")
+            os.kill(os.getpid(), signal.SIGKILL)
+    return real(path, write)
+files._atomic_write = dying
+from test_kill_resume import SWEEP
+from imrl_jax.runtime import executor as EX
+from imrl_jax.sweep import run_sweep
+kw = {"num_cpus": 2} if sys.argv[2] == "ray" else {}
+run_sweep(SWEEP, sys.argv[3], progress=False, executor=EX.make_executor(sys.argv[2], **kw))
+"""
+
+
+@pytest.mark.parametrize("backend", ["ray"])  # local: the same driver code (and tests/test_kill_resume.py)
+def test_a_sweep_whose_driver_is_killed_resumes_without_rerunning_finished_configs(tmp_path, backend, request,
+                                                                                  straight_sweep):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.run([sys.executable, "-c", SWEEP_CHILD, str(TESTS), backend, str(tmp_path), "2"],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+    folders = sorted((tmp_path / "development").iterdir())
+    done = [f for f in folders if files.is_finished(f)]
+    assert len(folders) == 2 and len(done) == 1  # killed writing the second config's metrics
+    before = {p.name: p.stat().st_mtime_ns for p in done[0].iterdir()}
+    ex = request.getfixturevalue("ray_ex" if backend == "ray" else "local_ex")
+    got = run_sweep(SWEEP, tmp_path, progress=False, executor=ex)
+    assert {p.name: p.stat().st_mtime_ns for p in done[0].iterdir()} == before  # the finished one was not rerun
+    _assert_same_sweep(got, straight_sweep)
 
 
 def _pool(tmp_path, ex, **kw):
@@ -121,7 +169,7 @@ def test_the_lane_pool_gives_the_same_arrays_on_local_processes_and_on_ray(tmp_p
     _pool(ref, EX.InlineExecutor())
     want = _collected(ref, pool_settings(ref)[1])
     for name, ex in (("local", local_ex), ("ray", ray_ex)):
-        _, seeds = _pool(tmp_path / name, ex, segment_s=0.0, end_segment_s=0.0)
+        _, seeds = _pool(tmp_path / name, ex, segment_s=1.0, end_segment_s=0.5)
         _assert_same(_collected(tmp_path / name, seeds), want)
         assert not (tmp_path / name / "pool_checkpoint.npz").exists()
 
@@ -155,13 +203,13 @@ def test_a_lane_pool_whose_driver_is_killed_resumes_without_rerunning_finished_l
     out = tmp_path / "killed"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env.pop("RAY_ADDRESS", None)
-    proc = subprocess.run([sys.executable, "-c", CHILD, str(TESTS), backend, str(out), "2"], capture_output=True,
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(TESTS), backend, str(out), "1"], capture_output=True,
                           text=True, timeout=300, env=env)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
     before = {p: p.stat().st_mtime_ns for p in out.glob("*/lane_*.npz")}
     assert (out / "pool_checkpoint.npz").exists() and before  # started lanes and finished ones kept
     ex = request.getfixturevalue("ray_ex" if backend == "ray" else "local_ex")
-    written, seeds = _pool(out, ex, segment_s=0.0, end_segment_s=0.0)
+    written, seeds = _pool(out, ex, segment_s=0.5, end_segment_s=0.5)
     assert not {str(p) for p in before} & set(written)  # no finished lane ran again
     assert {p: p.stat().st_mtime_ns for p in before} == before
     ref = tmp_path / "straight"

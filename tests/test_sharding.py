@@ -1,0 +1,76 @@
+"""The lane (or seed) axis of a jitted chunk sharded over the devices gives the numbers of one device, bit for bit:
+with two CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, set before jax is imported, so in a
+subprocess) the task phase's lanes (`runtime.lanes.lane_sharding` in `run_lanes`) and a development run's seeds
+(`agents.development.seed_sharding`) are placed on both devices and every array equals the one-device run's."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+TESTS = Path(__file__).resolve().parent
+
+CHILD = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import jax
+import numpy as np
+from configs import flat_config, task_config
+from test_kill_resume import DEV
+from test_tasks import handmade_snapshot
+from imrl_jax.agents.development import run_development, seed_sharding
+from imrl_jax.envs.multivalley import EnvParams
+from imrl_jax.runtime import lanes as L
+from imrl_jax.runtime import tasks as RT
+
+out = {"devices": len(jax.devices())}
+placed = []
+real = L.lane_sharding
+def spy(n):
+    f = real(n)
+    def place(tree):
+        tree = f(tree)
+        placed.append(len({d for x in jax.tree.leaves(tree) for d in x.devices()}))
+        return tree
+    return place
+L.lane_sharding = spy
+env = EnvParams(max_steps_in_episode=300)
+sk = RT.run_tasks_batch(task_config(n_episodes=6, env=env, chunk_steps=150),
+                        [(handmade_snapshot(2), [0, 1], [0, 1])], ["a"], progress=False)[0]
+fl = RT.run_flat(flat_config(n_episodes=6, env=env, chunk_steps=150), [0, 1, 2, 3], progress=False)
+out["lane_devices"] = max(placed)
+x = jax.numpy.zeros((2, 3))
+out["seed_devices"] = len(seed_sharding(2)(x).devices())
+import dataclasses
+dev = run_development(dataclasses.replace(DEV, total_steps=2_000, snapshot_steps=(), graph_steps=()), seeds=[0, 1],
+                      progress=False)
+for name, r in (("skills", sk), ("flat", fl)):
+    out[name] = {k: np.asarray(getattr(r, k)).tolist() for k in ("steps_per_episode", "tasks", "solved")}
+out["dev"] = {k: np.asarray(v).tolist() for k, v in dev.metrics.items()}
+print("RESULT" + json.dumps(out))
+"""
+
+
+def _run(devices: int) -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"])
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(TESTS)], capture_output=True, text=True, env=env,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
+    return json.loads(line[len("RESULT"):])
+
+
+def test_lanes_and_seeds_sharded_over_two_devices_give_the_numbers_of_one():
+    one, two = _run(1), _run(2)
+    assert one["devices"] == 1 and two["devices"] == 2
+    assert one["lane_devices"] == 1 and two["lane_devices"] == 2  # the lanes were placed on both devices
+    assert two["seed_devices"] == 2
+    for name in ("skills", "flat", "dev"):
+        assert one[name].keys() == two[name].keys()
+        for k in one[name]:
+            np.testing.assert_array_equal(np.asarray(one[name][k]), np.asarray(two[name][k]), err_msg=f"{name} {k}")
