@@ -135,10 +135,11 @@ def run_segment(config: TaskConfig, cap: Sequence[int], lanes: list[dict], spare
                 progress: bool = False, lane_step_s: float = 0.0) -> dict:
     """One executor call of the pool: `lanes` (dicts with "id", "seed", "parts" (the lane's skills as host arrays),
     "state" (None: not started), "steps", "core_s", "count") through one batch at capacity `cap` for about
-    `budget_s` seconds; a finished lane's slot goes to the next of `spares`. Returns {"lanes": every lane that
-    started, with "done" and, where done, "record" (lengths, tasks, solved); "compiled": the batch shapes compiled;
-    "lane_step_s": the last cost per row-step}. Spares that did not start are not returned. compiled, lane_step_s:
-    the shapes compiled before in this run and the cost per row-step seen (`pad_rows`, `batch_rows`)."""
+    `budget_s` seconds (compiles not counted); a finished lane's slot goes to the next of `spares`. Returns
+    {"lanes": every lane that started, with "done" and, where done, "record" (lengths, tasks, solved); "compiled":
+    the batch shapes compiled; "lane_step_s": the last cost per row-step}. Spares that did not start are not
+    returned. compiled, lane_step_s: the shapes compiled before in this run and the cost per row-step seen
+    (`pad_rows`, `batch_rows`)."""
     if cache_dir:  # the workers of one machine compile each batch shape once between them
         os.makedirs(cache_dir, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", cache_dir)
@@ -185,7 +186,9 @@ def run_segment(config: TaskConfig, cap: Sequence[int], lanes: list[dict], spare
         dt = time.perf_counter() - tc
         new = shape not in shapes_seen
         shapes_seen.add(shape)
-        if not new:
+        if new:  # the budget is for running lanes: a compile (seconds, on a fresh worker) does not count
+            t0 += dt
+        else:
             lane_step_s = dt / (rows * p.chunk_steps)
         for ln, c in zip(slots, counts, strict=True):
             ln["steps"] += p.chunk_steps
