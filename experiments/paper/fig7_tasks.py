@@ -209,18 +209,14 @@ def run_figure(args, out: Path, ex) -> None:
             load_same_config(out / "flat", fcfg, seeds=seeds)
         else:
             claim(out / "flat", fcfg, seeds)
-    # Longest first, so that the queue of settings balances over the processes: short developmental periods give
-    # the longest episodes, prediction error's longer than novelty's (docs/tasks.md); flat steps fastest.
+    # Longest first, so that the lanes balance over the workers: short developmental periods give the longest
+    # episodes, prediction error's longer than novelty's (docs/tasks.md); flat steps fastest.
     order = sorted(to_run, key=lambda k: (k[1], k[0] != "prediction_error"))
-    items = [(tcfg, snapshots[k], seeds, labels[k], out / labels[k], out / f"checkpoint_{labels[k]}.npz")
-             for k in order]
-    if not args.no_flat and not files.is_finished(out / "flat"):
-        items.append((fcfg, None, seeds, "flat", out / "flat", out / "checkpoint_flat.npz"))
+    flat_todo = not args.no_flat and not files.is_finished(out / "flat")
     timings["processes"] = ex.workers if args.batch == "pool" else 1
-    if args.batch == "pool" and (to_run or len(items)):
+    if args.batch == "pool" and (to_run or flat_todo):
         run_pool_figure(tcfg, fcfg, [(labels[k], snapshots[k]) for k in order], seeds, out, ex,
-                        args.pool_batch, flat=not args.no_flat and not files.is_finished(out / "flat"),
-                        digests={labels[k]: digests[k] for k in order})
+                        args.pool_batch, flat=flat_todo, digests={labels[k]: digests[k] for k in order})
         for k in to_run:
             results[labels[k]] = load_same_config(out / labels[k], tcfg, digests[k], seeds)
         groups = []

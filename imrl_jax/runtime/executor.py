@@ -6,13 +6,14 @@ task-phase lane segments of Figure 7), behind one interface with two backends.
         results = ex.gather(futures)                # in order; a failed call raises ExecutorError naming its label
 
 - `local` (the default, no dependency beyond the standard library): a `concurrent.futures.ProcessPoolExecutor` of
-  spawned processes, one per core, each pinned to a core of its own before JAX creates its backend, so XLA sizes its
-  thread pools to one CPU. Per-step operations of these agents are small: XLA's intra-op threads cost more in
-  hand-offs than a second core gives, and two single-threaded processes run 2.3x one process with the default
-  threads (docs/runtime.md). A worker that dies (killed, out of memory) breaks the pool: it is rebuilt and the calls
-  it held are submitted again, `retries` times, then reported.
+  spawned processes, one per core (one in all on an accelerator, which holds every device), each pinned to a core
+  of its own before JAX creates its backend, so XLA sizes its thread pools to one CPU. Per-step operations of these
+  agents are small: XLA's intra-op threads cost more in hand-offs than a second core gives, and two single-threaded
+  processes run 2.3x one process with the default threads (docs/runtime.md). A worker that dies (killed, out of
+  memory) breaks the pool: it is rebuilt and the calls it held are submitted again, `retries` times, then reported.
 - `ray`: one Ray actor per worker slot, each holding `cpus` CPUs (XLA creates its pool with that many threads: the
-  backend is created while the actor's thread is pinned to that many of its CPUs) or one accelerator (`gpus=1`).
+  backend is created while the actor's thread is pinned to that many of its CPUs) or one accelerator (`gpus=1`, the
+  default where the cluster has GPUs).
   `address` (or RAY_ADDRESS) connects to a running cluster, checked with a socket within `CONNECT_TIMEOUT_S`;
   without one a local Ray is started (or the one this process started already is used). Ray restarts an actor
   that died and runs its call again (`retries` times), then the call fails with ExecutorError naming it.
@@ -89,6 +90,13 @@ def _local_worker_init(cores, log_level: int, platform: str | None) -> None:
         if core is not None:
             os.sched_setaffinity(0, {core})
     pin_xla_threads(1)
+
+
+def _accelerator() -> bool:
+    """Whether JAX's default backend here is an accelerator (creates the driver's backend)."""
+    import jax
+
+    return jax.default_backend() != "cpu"
 
 
 def cpu_cores() -> list[int]:
@@ -176,6 +184,8 @@ class LocalExecutor(Executor):
             raise ValueError("the local executor needs at least one core")
         if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
             raise ValueError(f"workers must be a positive int, got {workers!r}")
+        if workers is None and _accelerator():
+            workers = 1  # one process holds every device, the seeds or lanes sharded over them
         self.workers = min(workers or len(cores), len(cores))
         self.cores = cores[: self.workers]
         self.retries = retries
@@ -190,7 +200,7 @@ class LocalExecutor(Executor):
         cores = ctx.Queue()
         for c in self.cores:
             cores.put(c)
-        platform = os.environ.get("JAX_PLATFORMS") or "cpu"
+        platform = os.environ.get("JAX_PLATFORMS")  # the driver's choice for its workers
         return cf.ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_local_worker_init,
                                       initargs=(cores, logging.getLogger().getEffectiveLevel(), platform))
 
@@ -287,8 +297,8 @@ class RayExecutor(Executor):
 
     name = "ray"
 
-    def __init__(self, workers: int | None = None, address: str | None = None, cpus: int = 1, gpus: int = 0,
-                 retries: int = RETRIES, num_cpus: int | None = None):
+    def __init__(self, workers: int | None = None, address: str | None = None, cpus: int = 1,
+                 gpus: int | None = None, retries: int = RETRIES, num_cpus: int | None = None):
         try:
             import ray
         except ImportError:
@@ -298,8 +308,8 @@ class RayExecutor(Executor):
             check_ray_address(address)
         self._started = False
         if not ray.is_initialized():
-            platform = os.environ.get("JAX_PLATFORMS")
-            env = {"env_vars": {"JAX_PLATFORMS": platform}} if platform and not gpus else None
+            platform = os.environ.get("JAX_PLATFORMS")  # the driver's choice (the tests' "cpu") for its workers
+            env = {"env_vars": {"JAX_PLATFORMS": platform}} if platform else None
             if address is None:
                 ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=env, log_to_driver=True)
             else:
@@ -307,6 +317,8 @@ class RayExecutor(Executor):
             self._started = True
         self.shared_files = address is None  # a local Ray's workers see this machine's files
         res = ray.cluster_resources()
+        if gpus is None:  # one accelerator per worker where the cluster has them, else `cpus` CPUs
+            gpus = 1 if res.get("GPU", 0) >= 1 else 0
         if gpus:
             slots = int(res.get("GPU", 0) // gpus)
             if slots < 1:
