@@ -1,6 +1,7 @@
 """Figure 9 (paper §4.2.3): the greedy skill policy reaching target C, drawn as the paper does: the arm where a skill
 starts in yellow, where it ends in red. Replays every seed's C lane of fig10_octopus.py (its final top level and
-the skills' best ES weights, ε = 0) from rest; reports per seed the steps to C and the skills used, and draws the
+ε = 0, the skills' best ES weights, or where those miss C their current children, the policies the top level was
+learned with) from rest; reports per seed the steps to C and the skills used, and draws the
 seed that reaches C in the fewest steps with the most distinct skills (plus a GIF of its trajectory).
 
     .venv/bin/python experiments/paper/fig9_octopus.py [--fig10 results/fig10_octopus] [--max-steps 200]
@@ -67,12 +68,19 @@ def main(argv=None):
         if t != "C":
             continue
         lane, table = jax.tree.map(lambda x, i=i: x[i], lanes), jax.tree.map(lambda x, i=i: x[i], tables)
-        states, opts, hits, new = agent.rollout(lane, table, args.max_steps)
+        tries = {}
+        for best in (True, False):  # the skills' best ES weights, then the children the top level learned with
+            states, opts, hits, new = agent.rollout(lane, table, args.max_steps, best=best)
+            tries[best] = (states, opts, hits, new)
+            if hits.any():
+                break
+        weights = "best" if best else "current"
+        states, opts, hits, new = tries[best]
         first = int(np.argmax(hits)) + 1 if hits.any() else None
         n = first or args.max_steps
         segs = segments(opts, new, n)
         skills = sorted({o for o, _, _ in segs if o != 0})
-        runs.append({"seed": seed, "steps": first, "skills_used": len(skills), "segments": segs,
+        runs.append({"seed": seed, "steps": first, "skills_used": len(skills), "segments": segs, "weights": weights,
                      "states": states, "n": n})
     reached = [r for r in runs if r["steps"] is not None]
     best = min(reached or runs, key=lambda r: ((r["steps"] or 10**9) if r["skills_used"] >= 3 else 10**6
@@ -94,7 +102,7 @@ def main(argv=None):
     steps = [r["steps"] if r["steps"] is not None else np.inf for r in runs]
     summary = {
         "paper": "C reached in 22 steps with three skills (11 + 6 + 5 steps)",
-        "per_seed": [{k: r[k] for k in ("seed", "steps", "skills_used", "segments")} for r in runs],
+        "per_seed": [{k: r[k] for k in ("seed", "steps", "skills_used", "segments", "weights")} for r in runs],
         "median_steps": (float(np.median(steps)) if np.isfinite(np.median(steps)) else None) if steps else None,
         "seeds_reaching_C": len(reached), "seeds": len(runs),
         "any_within_30_with_3_skills": any(r["steps"] is not None and r["steps"] <= 30 and r["skills_used"] >= 3
@@ -103,7 +111,8 @@ def main(argv=None):
     }
     files.write_json(out / "summary.json", summary)
     for r in runs:
-        print(f"seed {r['seed']}: steps {r['steps']}, skills {r['skills_used']}, segments {r['segments']}")
+        print(f"seed {r['seed']}: steps {r['steps']} ({r['weights']} weights), skills {r['skills_used']}, "
+              f"segments {r['segments'][:8]}")
     print(f"median steps {summary['median_steps']}; within 30 with >= 3 skills: "
           f"{summary['any_within_30_with_3_skills']}; wrote {out}")
     return summary

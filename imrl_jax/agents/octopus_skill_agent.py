@@ -132,8 +132,9 @@ class OctopusSkillAgent:
         return lanes.replace(cluster=clusters), tables
 
     # ------------------------------------------------------------------ one step
-    def lane_step(self, st: LaneState, table: SkillTable, greedy: bool = False):
-        """One step of one lane; `greedy`: ε = 0, the ES's best weights, no learning (the rollout)."""
+    def lane_step(self, st: LaneState, table: SkillTable, greedy: bool = False, best: bool = True):
+        """One step of one lane; `greedy`: ε = 0 and no learning (the rollout), with the ES's best weights
+        (`best`) or the children the task phase executes now."""
         c, sk = self.config, self.skills
         top = c.top
         k_next, k_u = jax.random.split(st.key)
@@ -156,7 +157,7 @@ class OctopusSkillAgent:
         lam = st.es.children.shape[1]
         theta = (jnp.where(st.es.es.generation[option] > 0, st.es.es.parents[option, 0],
                            st.es.children[option, jnp.minimum(st.es.child[option], lam - 1)])
-                 if greedy else skill_weights(st.es, option))
+                 if greedy and best else skill_weights(st.es, option))
         action = jnp.where(is_skill, linear.policy(theta, s), explore_action)
 
         obs, env_state, _, _, _, _ = self.env.step(k_next, st.env_state, action, self.params)
@@ -234,10 +235,11 @@ class OctopusSkillAgent:
         return st
 
     # ------------------------------------------------------------------ Fig. 9
-    def rollout(self, st: LaneState, table: SkillTable, max_steps: int | None = None):
+    def rollout(self, st: LaneState, table: SkillTable, max_steps: int | None = None, best: bool = True):
         """The greedy policy of one lane (unstacked) from rest: (states EnvState stacked (T + 1,), options (T,),
         hit (T,), new (T,) an invocation starts at this step); T = max_steps (default the config's). The steps
-        after the first hit belong to later episodes."""
+        after the first hit belong to later episodes. best: the skills' best ES weights, else their current
+        children (the policies the top level was learned with)."""
         t = max_steps or self.config.max_steps
         _, rest = self.env.reset(st.key, self.params)
         st = st.replace(env_state=rest, obs=self.env.get_obs(rest).astype(jnp.float32), need_choice=jnp.asarray(True),
@@ -247,7 +249,7 @@ class OctopusSkillAgent:
         @jax.jit
         def run(st):
             def body(s, _):
-                s2, info = self.lane_step(s, table, greedy=True)
+                s2, info = self.lane_step(s, table, greedy=True, best=best)
                 return s2, (s2.env_state, info["option"], info["hit"], info["new"])
             return jax.lax.scan(body, st, None, length=t)[1]
 
