@@ -46,18 +46,20 @@ class ExecutorError(RuntimeError):
 
 
 # --------------------------------------------------------------------------------------------- worker setup
-def pin_xla_threads(n_threads: int = 1) -> None:
+def pin_xla_threads(n_threads: int = 1, first: int = 0) -> None:
     """Create this process's JAX CPU backend with `n_threads` intra-op threads: XLA sizes its pool by the CPUs the
-    creating thread may run on, so the thread is pinned to `n_threads` of its CPUs while the backend is created and
-    its affinity restored afterwards. Has an effect only where the backend does not exist yet (a fresh worker
-    process); on systems without `os.sched_setaffinity` the backend is created with XLA's defaults."""
+    creating thread may run on, so the thread is pinned to `n_threads` of its CPUs (from the `first`-th, cyclically)
+    while the backend is created and its affinity restored afterwards. XLA's pool threads keep the CPUs they were
+    created on, so workers side by side on one machine pass different `first`. Has an effect only where the backend
+    does not exist yet (a fresh worker process); without `os.sched_setaffinity` XLA's defaults apply."""
     import jax
 
     if not hasattr(os, "sched_setaffinity"):
         jax.devices()
         return
-    before = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, set(sorted(before)[: max(1, n_threads)]))
+    before = sorted(os.sched_getaffinity(0))
+    n = max(1, min(n_threads, len(before)))
+    os.sched_setaffinity(0, {before[(first + k) % len(before)] for k in range(n)})
     try:
         jax.devices()
     finally:
@@ -284,9 +286,9 @@ def check_ray_address(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Non
 class _RayWorker:
     """A Ray actor: creates its backend with one XLA thread per CPU it holds, then runs calls."""
 
-    def __init__(self, threads: int, log_level: int):
+    def __init__(self, threads: int, log_level: int, index: int = 0):
         logging.basicConfig(level=log_level, format="%(message)s")
-        pin_xla_threads(threads)
+        pin_xla_threads(threads, first=index * threads)  # the actors of one machine on different CPUs
 
     def call(self, fn, args, kwargs):
         return fn(*args, **kwargs)
@@ -330,8 +332,8 @@ class RayExecutor(Executor):
         self.workers = max(1, min(workers or slots, slots))
         actor = ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=retries, max_task_retries=retries)(_RayWorker)
         level = logging.getLogger().getEffectiveLevel()
-        self._new_actor = lambda: actor.remote(cpus, level)
-        self._actors = [self._new_actor() for _ in range(self.workers)]
+        self._new_actor = lambda i=0: actor.remote(cpus, level, i)
+        self._actors = [self._new_actor(i) for i in range(self.workers)]
         self._free = deque(self._actors)
         self._queue: deque = deque()
         self._lock = threading.Lock()
@@ -370,7 +372,8 @@ class RayExecutor(Executor):
         elif isinstance(e, ex.RayActorError | ex.WorkerCrashedError):
             out.set_exception(ExecutorError(f"{label}: its Ray worker died and it was retried {self.retries} "
                                             f"times ({type(e).__name__})"))
-            actor = self._new_actor()  # in place of the dead one, which takes no more calls
+            actor = self._new_actor(len(self._actors))  # in place of the dead one, which takes no more calls
+            self._actors.append(actor)
         else:
             out.set_exception(_failed(label, e))
         if actor is not None:
