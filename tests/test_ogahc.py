@@ -16,6 +16,7 @@ from imrl_jax.graph.ogahc import (
     cluster_counts,
     node_cluster,
     ogahc,
+    relative_neighbours,
     skills,
     wilson_upper,
 )
@@ -504,3 +505,86 @@ def test_multivalley_acceptance_four_valleys_eight_skills():
     adjacent = {(0, 1), (1, 0), (0, 2), (2, 0), (1, 3), (3, 1), (2, 3), (3, 2)}
     assert len(sk) == 8
     assert {(owner[a], owner[b]) for a, b in sk} == adjacent
+
+
+# --------------------------------------------------------------------------------------------------- relaxations
+def test_undo_splits_merges_established_clusters_the_graph_joins():
+    rng = np.random.default_rng(7)
+    g1 = two_cliques_graph(rng)
+    p1 = ogahc(g1, "random_walk", min_cluster_size=20)
+    g2 = graph_from_counts(clique_counts((50,)), g1.nodes)  # now one dense region
+    kept = ogahc(g2, "random_walk", previous=p1, min_cluster_size=20)
+    undone = ogahc(g2, "random_walk", previous=p1, min_cluster_size=20, undo_splits=True)
+    assert kept.n_clusters == 2 and undone.n_clusters == 1
+    # the merged cluster keeps an identity of the previous partition, and the dendrogram still rebuilds it
+    assert int(undone.labels[0]) in set(p1.established.tolist())
+    assert dendrogram_clusters(undone) == clusters_of(undone)
+    assert undone.next_id == p1.next_id
+    # a split the current graph still supports stays
+    again = ogahc(g1, "random_walk", previous=p1, min_cluster_size=20, undo_splits=True)
+    np.testing.assert_array_equal(again.labels, p1.labels)
+
+
+def grid_strengths(n: int) -> dict:
+    """Pair strengths 100 / d² between the cells of an n × n grid (d: the distance of the cell centres)."""
+    cells = [(i, j) for j in range(n) for i in range(n)]
+    return {(a, b): 100.0 / ((cells[a][0] - cells[b][0]) ** 2 + (cells[a][1] - cells[b][1]) ** 2)
+            for a in range(len(cells)) for b in range(a + 1, len(cells))}
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_relative_neighbours_of_a_grid_are_its_edges(n):
+    kept = relative_neighbours(grid_strengths(n))
+    cells = [(i, j) for j in range(n) for i in range(n)]
+    want = {(a, b) for a in range(n * n) for b in range(a + 1, n * n)
+            if abs(cells[a][0] - cells[b][0]) + abs(cells[a][1] - cells[b][1]) == 1}
+    assert set(kept) == want
+
+
+def test_relative_neighbours_keeps_a_strong_diagonal_and_matches_reference():
+    s = {(0, 1): 100.0, (0, 2): 80.0, (1, 3): 60.0, (2, 3): 50.0, (0, 3): 70.0, (1, 2): 5.0}
+    # 0-3 (70) survives: no third cluster is joined to both 0 and 3 more strongly; it in turn removes 1-3 (60,
+    # through 0: 100 and 70) and 2-3 (50, through 0: 80 and 70); 1-2 (5) goes through 0
+    assert set(relative_neighbours(s)) == {(0, 1), (0, 2), (0, 3)}
+    rng = np.random.default_rng(3)
+    for _ in range(20):  # against the definition written as plain loops
+        k = 5
+        s = {(a, b): float(rng.integers(1, 50)) for a in range(k) for b in range(a + 1, k) if rng.random() < 0.7}
+        got = relative_neighbours(s)
+
+        def st(a, b, s=s):
+            return s.get((min(a, b), max(a, b)), 0.0)
+
+        want = {}
+        for (a, b), v in s.items():
+            blocked = False
+            for c in range(k):
+                if c not in (a, b) and st(a, c) > v and st(c, b) > v:
+                    blocked = True
+            if not blocked:
+                want[(a, b)] = v
+        assert got == want
+
+
+def test_skills_prune_drops_a_weak_diagonal():
+    sizes = (30, 30, 30, 30)  # valleys 0 1 / 2 3 of a 2 x 2 grid
+    counts = clique_counts(sizes, per_edge=2.0)
+    b = blocks_of(sizes)
+    for (x, y), k in {(0, 1): 3, (0, 2): 3, (1, 3): 3, (2, 3): 3, (0, 3): 1}.items():
+        for t in range(k):
+            counts[b[x][t], b[y][t]] += 1.0
+            counts[b[y][t], b[x][t]] += 1.0
+    g = graph_from_counts(counts)
+    p = ogahc(g, "random_walk", min_cluster_size=20, min_skill_count=1, skill_ratio=0.0, prune=False)
+    assert p.n_clusters == 4
+    own = {int(p.labels[b[v][0]]): v for v in range(4)}
+    pairs = lambda sk: {(own[a], own[c]) for a, c in sk}  # noqa: E731
+    assert (0, 3) in pairs(p.skills)  # the paper's reading: joined, so a skill
+    pruned = skills(p, g, prune=True)
+    assert pairs(pruned) == {(0, 1), (1, 0), (0, 2), (2, 0), (1, 3), (3, 1), (2, 3), (3, 2)}
+    q = ogahc(g, "random_walk", min_cluster_size=20, min_skill_count=1, skill_ratio=0.0)  # pruning by default
+    assert sorted(q.skills) == sorted(pruned)
+    with pytest.raises(TypeError, match="prune"):
+        ogahc(g, "random_walk", prune="yes")
+    with pytest.raises(TypeError, match="undo_splits"):
+        ogahc(g, "random_walk", undo_splits=1)

@@ -60,7 +60,6 @@ from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.graph.ifige import IFIGE
 from imrl_jax.graph.ogahc import Partition, ogahc
-from imrl_jax.graph.ogahc import skills as ogahc_skills
 from imrl_jax.learn import cmac, options, qlearning, traces
 from imrl_jax.learn.options import SkillTable
 from imrl_jax.learn.qlearning import SMDPReturn
@@ -327,9 +326,10 @@ def discover(
     oc = config.ogahc
     partition = ogahc(
         graph, oc.linkage, psi=oc.psi, previous=previous, zeta=config.ifige.zeta,
-        min_cluster_size=oc.min_cluster_size,
+        min_cluster_size=oc.min_cluster_size, min_skill_count=oc.min_skill_count, skill_ratio=oc.skill_ratio,
+        prune=oc.prune, undo_splits=oc.undo_splits,
     )
-    return partition, ogahc_skills(partition, graph)
+    return partition, list(partition.skills)
 
 
 def run_development(
@@ -350,6 +350,8 @@ def run_development(
     when the run finishes. It is plain data (npz and JSON, `imrl_jax.files`), never a pickle.
     One process, the seeds vmapped; `imrl_jax.runtime.development.develop` splits them over processes.
     label: the progress lines' tag (default: the motivation).
+    callback: called after every chunk with {"step", "carry", "graphs" (the IFIGE objects), "partitions",
+    "transitions": (s, a, s') of the chunk, numpy (seeds, chunk_steps, ...) in scaled units}.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -475,7 +477,8 @@ def run_development(
                 "graphs_kept": graphs_kept, "timings": timings,
             }, tree={"carry": carry, "tables": tables})
         if callback is not None:
-            callback({"step": steps_done, "carry": carry, "graphs": graphs, "partitions": partitions})
+            callback({"step": steps_done, "carry": carry, "graphs": graphs, "partitions": partitions,
+                      "transitions": (s, a, s2)})
 
     metrics, per_skill = _metrics(win_sums, chunk_vals, c.window)
     steps = np.arange(1, metrics["success_ratio"].shape[1] + 1) * c.window

@@ -39,6 +39,14 @@ class OGAHCConfig:
     period: int = 5_000  # §4.1.2: skill discovery every 5 000 steps
     min_cluster_size: int = 40  # [D] 40 rather than 20: more robust (docs/ogahc.md study)
     absorb_fragments: bool = True  # [D] skills see fragment nodes as part of the nearest established cluster
+    # [D] the skill rule (docs/ogahc.md): accumulated pooled exemplar transitions >= min_skill_count and
+    # >= skill_ratio x the strongest pair of either cluster; `prune`: only relative neighbours (no third cluster
+    # joined to both more strongly). 0 and True rather than the earlier 0.15 and False: 8 adjacent skills on
+    # 13 of 20 novelty runs instead of 5 on the same graphs
+    min_skill_count: float = 10.0
+    skill_ratio: float = 0.0
+    prune: bool = True
+    undo_splits: bool = False  # [D] splits the current graph contradicts are undone (docs/ogahc.md)
 
     def __post_init__(self):
         name = "OGAHCConfig"
@@ -52,6 +60,10 @@ class OGAHCConfig:
         check_int(name, "period", self.period, lo=1)
         check_int(name, "min_cluster_size", self.min_cluster_size, lo=1)
         check_bool(name, "absorb_fragments", self.absorb_fragments)
+        check_range(name, "min_skill_count", self.min_skill_count, lo=0.0, lo_open=True)
+        check_range(name, "skill_ratio", self.skill_ratio, lo=0.0, hi=1.0)
+        check_bool(name, "prune", self.prune)
+        check_bool(name, "undo_splits", self.undo_splits)
 
 
 @dataclasses.dataclass(frozen=True)

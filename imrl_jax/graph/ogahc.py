@@ -45,11 +45,14 @@ DEFAULT_ZETA = 0.3  # §4.1.2: IFIGE split distance ζ = 0.3, reused as the rela
 DEFAULT_MIN_CLUSTER_SIZE = 40  # [D] 40 rather than the first reading's 20: more robust (docs/ogahc.md study)
 DEFAULT_Z = 3.0  # [D] docs/ogahc.md: Wilson bound with z = 3
 # [D] skill rule (docs/ogahc.md): accumulated pooled exemplar transitions between two established clusters must be
-# >= DEFAULT_MIN_SKILL_COUNT and >= DEFAULT_SKILL_RATIO x the strongest connection of either cluster. The paper's
-# "connected" is min_count=1, ratio=0; it makes diagonal skills in the multi-valley from IFIGE's v -> NN_{V∖{v}}(s')
-# edges near the point where all four valleys meet.
+# >= DEFAULT_MIN_SKILL_COUNT (and >= a skill_ratio x the strongest connection of either cluster, 0 by default), and
+# the pair must be relative neighbours (DEFAULT_PRUNE: no third cluster joined to both more strongly). The paper's
+# "connected" is min_count=1, ratio=0, no pruning; it makes diagonal skills in the multi-valley from IFIGE's
+# v -> NN_{V∖{v}}(s') edges near the point where all four valleys meet. A ratio of 0.15 (the earlier default)
+# dropped adjacent pairs the agent seldom crosses next to pairs it practises.
 DEFAULT_MIN_SKILL_COUNT = 10
-DEFAULT_SKILL_RATIO = 0.15
+DEFAULT_SKILL_RATIO = 0.0
+DEFAULT_PRUNE = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +90,7 @@ class Partition:
     skills: tuple[tuple[int, int], ...] = ()
     min_skill_count: float = 1.0
     skill_ratio: float = 0.0
+    prune: bool = False
 
     @property
     def n_nodes(self) -> int:
@@ -235,17 +239,18 @@ class _Agglomerator:
             link = tot / (self.size[r][:, None] + self.size[None, :]) ** 2
         return np.where(ok, link, np.inf)
 
-    def run(self, psi: float):
+    def run(self, psi: float, step: int = 0):
+        """Merge while the smallest admissible linkage is ≤ ψ; `step` numbers the first new dendrogram id n + step
+        (a second phase continues the first's numbering)."""
         n = self.n
         merges, merge_link, merge_size = [], [], []
-        if n < 2:
+        if n < 2 or self.active.sum() < 2:
             return merges, merge_link, merge_size
         idx = np.arange(n)
         block = self.rows(idx)
         best = block.min(axis=1)
         barg = block.argmin(axis=1)
         del block
-        step = 0
         while True:
             i = int(np.argmin(best))
             val = float(best[i])
@@ -335,6 +340,8 @@ def ogahc(
     min_cluster_size: int = DEFAULT_MIN_CLUSTER_SIZE,
     min_skill_count: float | None = None,
     skill_ratio: float | None = None,
+    undo_splits: bool = False,
+    prune: bool = DEFAULT_PRUNE,
 ) -> Partition:
     """Partition `graph`'s nodes so that no cluster's inner linkage exceeds ψ (greedy bottom-up).
 
@@ -343,13 +350,20 @@ def ogahc(
     zeta: a node farther than ζ (scaled state units) from its nearest previous node gets no label.
     reading / z: random_walk crossing-probability reading ("wilson", "count", "node_mean") and the Wilson z.
     min_cluster_size: clusters with at least this many nodes are established (hand on labels, make skills).
-    min_skill_count, skill_ratio: the skill rule of `skills` (None = DEFAULT_MIN_SKILL_COUNT / DEFAULT_SKILL_RATIO);
-        the evidence for a skill accumulates over invocations while both clusters stay established.
+    min_skill_count, skill_ratio, prune: the skill rule of `skills` (None = DEFAULT_MIN_SKILL_COUNT /
+        DEFAULT_SKILL_RATIO); the evidence for a skill accumulates over invocations while both clusters stay
+        established.
+    undo_splits: after the constrained agglomeration, go on merging whole clusters without the cannot-link
+        constraints while their linkage is ≤ ψ: a split made on an earlier, sparser graph that the current graph
+        contradicts is undone (the larger cluster keeps its identity).
     """
     if linkage not in LINKAGES:
         raise ValueError(f"unknown linkage {linkage!r}; choose one of {LINKAGES}")
     if reading not in READINGS:
         raise ValueError(f"unknown random_walk reading {reading!r}; choose one of {READINGS}")
+    for name, flag in (("undo_splits", undo_splits), ("prune", prune)):
+        if not isinstance(flag, bool | np.bool_):
+            raise TypeError(f"{name} must be a bool, got {flag!r}")
     z = float(z)
     if not (math.isfinite(z) and z >= 0.0):
         raise ValueError(f"z must be finite and >= 0, got {z}")
@@ -380,6 +394,10 @@ def ogahc(
         dist = shortest_path(adj, directed=False, unweighted=True) if n else np.zeros((0, 0))
     agg = _Agglomerator(counts, constraint, linkage, reading, z, weights, dist)
     merges, merge_link, merge_size = agg.run(psi)
+    if undo_splits and constraint.max(initial=-1) >= 0:
+        agg.label[:] = -1
+        more = agg.run(psi, step=len(merges))
+        merges, merge_link, merge_size = merges + more[0], merge_link + more[1], merge_size + more[2]
 
     next_id = previous.next_id if previous is not None else 0
     labels, next_id = _identities(agg.assign, inherit, constraint, next_id)
@@ -404,9 +422,10 @@ def ogahc(
         inherited_evidence=inherited,
         min_skill_count=float(min_skill_count),
         skill_ratio=float(skill_ratio),
+        prune=bool(prune),
     )
-    evidence = _evidence(part, graph, history=True)
-    return dataclasses.replace(part, evidence=evidence, skills=tuple(skills(part, graph)))
+    ev = _evidence(part, graph, history=True)
+    return dataclasses.replace(part, evidence=ev, skills=tuple(skills(part, graph)))
 
 
 def _check_skill_rule(min_count, ratio) -> None:
@@ -438,12 +457,14 @@ def skills(
     min_count: float | None = None,
     ratio: float | None = None,
     history: bool = True,
+    prune: bool | None = None,
 ) -> list[tuple[int, int]]:
     """Skill prototypes (paper §3.2.2): (source, target) for each ordered pair of distinct established clusters that
     are joined: their pooled exemplar transitions (both directions; with `history`, summed over the invocations
     while both clusters stayed established) number at least `min_count` and at least `ratio` times the strongest
-    connection of either cluster. None takes the partition's `min_skill_count` / `skill_ratio`; min_count=1,
-    ratio=0, history=False is the paper's rule (any edge).
+    connection of either cluster; with `prune`, a pair is then dropped when a third cluster is joined to both
+    more strongly (`relative_neighbours`). None takes the partition's `min_skill_count` / `skill_ratio` / `prune`;
+    min_count=1, ratio=0, history=False, prune=False is the paper's rule (any edge).
 
     Identities are those of `partition.labels`; the list is sorted.
     """
@@ -458,11 +479,24 @@ def skills(
     for (a, b), c in ev.items():
         strongest[a] = max(strongest.get(a, 0.0), c)
         strongest[b] = max(strongest.get(b, 0.0), c)
-    found = []
-    for (a, b), c in ev.items():
-        if c >= float(min_count) and c >= float(ratio) * max(strongest[a], strongest[b]):
-            found += [(a, b), (b, a)]
-    return sorted(found)
+    kept = {(a, b): c for (a, b), c in ev.items()
+            if c >= float(min_count) and c >= float(ratio) * max(strongest[a], strongest[b])}
+    if partition.prune if prune is None else prune:
+        kept = relative_neighbours(kept)
+    return sorted([(a, b) for a, b in kept] + [(b, a) for a, b in kept])
+
+
+def relative_neighbours(strength: dict) -> dict:
+    """Keep a pair {a, b} unless some third cluster c is joined to both more strongly than a is to b
+    (min(s(a, c), s(c, b)) > s(a, b)): the relative neighbourhood rule on the cluster graph [D]. Two regions that
+    meet only where a common neighbour meets both (diagonal valleys at the point where four valleys touch, or two
+    valleys seen joined across a third) are not adjacent; the pairs of a grid of regions are the grid's edges."""
+    def s(a, b):
+        return strength.get((min(a, b), max(a, b)), 0.0)
+
+    ids = sorted({x for ab in strength for x in ab})
+    return {(a, b): v for (a, b), v in strength.items()
+            if not any(min(s(a, c), s(c, b)) > v for c in ids if c != a and c != b)}
 
 
 def cluster_counts(partition: Partition, graph: TransitionGraph) -> np.ndarray:
