@@ -7,7 +7,7 @@ device there is (`agents.development.seed_sharding`: a one-axis mesh; one device
 
 One chunk compiles, the next `--chunks` are timed (the jitted vmapped step only: no graph updates, no discovery; the
 skill table stays empty). A seed's state is ~14 MB at the default 48 option slots, so `--capacity-options` (default
-8, ~2.5 MB) keeps 1 000 seeds within a small machine's memory; the steps cost about the same with no skills.
+8, ~3.6 MB) keeps 1 000 seeds within a small machine's memory; the steps cost about the same with no skills.
 """
 
 from __future__ import annotations
