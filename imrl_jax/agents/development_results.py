@@ -156,16 +156,23 @@ def save_snapshot(path, agent, carry, tables, slots, graphs, partitions, step: i
         "top_w": carry.top_w, "top_offsets": carry.top_cmac.offsets,
     })
     arrays.update({k: np.asarray(v) for k, v in host.items()})
-    for k, v in jax.device_get(tables.__dict__).items():
-        arrays[f"table/{k}"] = np.asarray(v)
+    arrays.update(skill_arrays(tables, graphs, partitions, slots))
+    arrays["n_seeds"] = np.asarray(len(graphs))
+    files.save_snapshot(path, arrays, step, run)
+
+
+def skill_arrays(tables, graphs, partitions, slots) -> dict[str, np.ndarray]:
+    """The snapshot entries of the skill discovery, shared by both domains: table/<field> (the skill tables, a
+    leading seed axis), and per seed i ifige/i/<field> (the graph), labels/i (the partition, where there is one)
+    and slots/i (k, 3) the (source, target, slot) map."""
+    arrays = {f"table/{k}": np.asarray(v) for k, v in jax.device_get(tables.__dict__).items()}
     for i, (g, p, sl) in enumerate(zip(graphs, partitions, slots, strict=True)):
         for k, v in g.to_arrays().items():
             arrays[f"ifige/{i}/{k}"] = v
         if p is not None:
             arrays[f"labels/{i}"] = np.asarray(p.labels)
         arrays[f"slots/{i}"] = np.asarray([[a, b, s] for (a, b), s in sl.items()], np.int32).reshape(-1, 3)
-    arrays["n_seeds"] = np.asarray(len(graphs))
-    files.save_snapshot(path, arrays, step, run)
+    return arrays
 
 
 def load_results(folder: str | Path, identity: files.RunIdentity | None = None) -> Results:

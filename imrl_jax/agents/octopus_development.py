@@ -37,6 +37,7 @@ from flax import struct
 
 from imrl_jax import files
 from imrl_jax.agents.development import option_labels
+from imrl_jax.agents.development_results import skill_arrays
 from imrl_jax.agents.octopus_config import OctopusDevelopmentConfig
 from imrl_jax.envs.octopus import EnvState, OctopusArm
 from imrl_jax.envs.scaling import scale
@@ -281,14 +282,7 @@ def save_snapshot(path, agent: OctopusDevelopment, carry: OctopusAgentState, tab
                                      "n_seeds": np.asarray(s)}
     for k, v in files.tree_arrays(host.es).items():
         arrays[f"es/{k}"] = v
-    for k, v in jax.device_get(tables.__dict__).items():
-        arrays[f"table/{k}"] = np.asarray(v)
-    for i, (g, p, sl) in enumerate(zip(graphs, partitions, slots, strict=True)):
-        for k, v in g.to_arrays().items():
-            arrays[f"ifige/{i}/{k}"] = v
-        if p is not None:
-            arrays[f"labels/{i}"] = np.asarray(p.labels)
-        arrays[f"slots/{i}"] = np.asarray([[a, b, sl_] for (a, b), sl_ in sl.items()], np.int32).reshape(-1, 3)
+    arrays.update(skill_arrays(tables, graphs, partitions, slots))
     files.save_snapshot(path, arrays, step, run)
 
 
