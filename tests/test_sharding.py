@@ -54,19 +54,30 @@ print("RESULT" + json.dumps(out))
 """
 
 
-def _run(devices: int) -> dict:
+def _start(devices: int) -> subprocess.Popen:
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"])
-    proc = subprocess.run([sys.executable, "-c", CHILD, str(TESTS)], capture_output=True, text=True, env=env,
-                          timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
+    return subprocess.Popen([sys.executable, "-c", CHILD, str(TESTS)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _result(proc: subprocess.Popen) -> dict:
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+    line = next(x for x in out.splitlines() if x.startswith("RESULT"))
     return json.loads(line[len("RESULT"):])
 
 
 def test_lanes_and_seeds_sharded_over_two_devices_give_the_numbers_of_one():
-    one, two = _run(1), _run(2)
+    procs = [_start(1), _start(2)]  # side by side: each is mostly a single-threaded compile
+    try:
+        one, two = (_result(p) for p in procs)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
     assert one["devices"] == 1 and two["devices"] == 2
     assert one["lane_devices"] == 1 and two["lane_devices"] == 2  # the lanes were placed on both devices
     assert two["seed_devices"] == 2
