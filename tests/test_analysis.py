@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from imrl_jax.analysis.results import mean_sem
 
@@ -45,3 +46,19 @@ def test_success_summary_second_half_pools_each_seed_then_averages():
              if ns[i, lo:b].sum() + nf[i, lo:b].sum() > 0]
         bins.append(np.mean(r))
     assert abs(s["at_1e5"] - np.mean(bins)) < 1e-12
+
+
+def test_bootstrap_ci_against_a_plain_resampling():
+    from imrl_jax.analysis.results import bootstrap_ci
+
+    x = np.array([3.0, 7.0, 4.0, 9.0, 5.0, 6.0, 2.0, 8.0])
+    lo, hi = bootstrap_ci(x, n_resamples=20_000)
+    rng = np.random.default_rng(1)  # a plain percentile bootstrap, written out
+    means = x[rng.integers(0, len(x), (20_000, len(x)))].mean(1)
+    ref_lo, ref_hi = np.percentile(means, [2.5, 97.5])
+    assert lo < x.mean() < hi
+    assert abs(lo - ref_lo) < 0.15 and abs(hi - ref_hi) < 0.15
+    assert bootstrap_ci([np.nan, 4.0]) == (4.0, 4.0)
+    assert all(np.isnan(v) for v in bootstrap_ci([np.nan]))
+    with pytest.raises(ValueError, match="level"):
+        bootstrap_ci(x, level=1.5)

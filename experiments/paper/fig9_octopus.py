@@ -4,8 +4,12 @@ starts in yellow, where it ends in red. Replays every seed's C lane of fig10_oct
 learned with) from rest; reports per seed the steps to C and the skills used, and draws the
 seed that reaches C in the fewest steps with the most distinct skills (plus a GIF of its trajectory).
 
+Beside the greedy rollout, per seed, what the skill repertoire can reach at all (imrl_jax.analysis.skill_reach):
+every sequence of up to --reach-depth skill executions from rest with the skills' best weights, and how many
+graph nodes hold an arm that covers each target. A target no sequence reaches is out of any top level's reach.
+
     .venv/bin/python experiments/paper/fig9_octopus.py [--fig10 results/fig10_octopus] [--max-steps 200]
-        [--out results/fig9_octopus] [--quick]
+        [--out results/fig9_octopus] [--reach-depth 4] [--quick]
 
 Paper: C in 22 steps with three skills (11 steps contract into an ∩-shape, 6 unroll the first half into an S,
 5 unroll the second half into a ∪).
@@ -29,6 +33,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from imrl_jax import files  # noqa: E402
 from imrl_jax.agents.octopus_config import OctopusTaskConfig  # noqa: E402
 from imrl_jax.agents.octopus_skill_agent import lanes_from_snapshot  # noqa: E402
+from imrl_jax.analysis import skill_reach  # noqa: E402
 from imrl_jax.envs.octopus import TARGETS  # noqa: E402
 from imrl_jax.envs.octopus_render import animate, draw_arm  # noqa: E402
 
@@ -49,8 +54,11 @@ def main(argv=None):
     ap.add_argument("--fig10", default=None, help="the results folder of fig10_octopus.py")
     ap.add_argument("--max-steps", type=int, default=200)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--reach-depth", type=int, default=4, help="skill sequences tried from rest (0: skip)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
+    if args.reach_depth < 0:
+        ap.error(f"--reach-depth must be >= 0, got {args.reach_depth}")
     src = Path(args.fig10 or ("results/fig10_octopus_quick" if args.quick else "results/fig10_octopus"))
     out = Path(args.out or ("results/fig9_octopus_quick" if args.quick else "results/fig9_octopus"))
     files.check_writable(out)
@@ -80,8 +88,15 @@ def main(argv=None):
         n = first or args.max_steps
         segs = segments(opts, new, n)
         skills = sorted({o for o, _, _ in segs if o != 0})
+        repertoire = {}
+        if args.reach_depth:
+            r = skill_reach.reach(table, lane.es, TARGETS, depth=args.reach_depth)
+            repertoire = {"depth": args.reach_depth, "executions": r["executions"], "truncated": r["truncated"],
+                          "fastest": {t: r[t] for t in TARGETS},
+                          "nodes_covering": skill_reach.coverage(table, TARGETS),
+                          "graph_nodes": int(np.asarray(table.node_valid).sum())}
         runs.append({"seed": seed, "steps": first, "skills_used": len(skills), "segments": segs, "weights": weights,
-                     "states": states, "n": n})
+                     "states": states, "n": n, "repertoire": repertoire})
     reached = [r for r in runs if r["steps"] is not None]
     best = min(reached or runs, key=lambda r: ((r["steps"] or 10**9) if r["skills_used"] >= 3 else 10**6
                                                  + (r["steps"] or 10**9), -r["skills_used"]))
@@ -102,7 +117,9 @@ def main(argv=None):
     steps = [r["steps"] if r["steps"] is not None else np.inf for r in runs]
     summary = {
         "paper": "C reached in 22 steps with three skills (11 + 6 + 5 steps)",
-        "per_seed": [{k: r[k] for k in ("seed", "steps", "skills_used", "segments", "weights")} for r in runs],
+        "per_seed": [{k: r[k] for k in ("seed", "steps", "skills_used", "segments", "weights", "repertoire")}
+                     for r in runs],
+        "repertoire_reaches_C": sum(bool(r["repertoire"] and r["repertoire"]["fastest"]["C"]) for r in runs),
         "median_steps": (float(np.median(steps)) if np.isfinite(np.median(steps)) else None) if steps else None,
         "seeds_reaching_C": len(reached), "seeds": len(runs),
         "any_within_30_with_3_skills": any(r["steps"] is not None and r["steps"] <= 30 and r["skills_used"] >= 3
@@ -113,6 +130,10 @@ def main(argv=None):
     for r in runs:
         print(f"seed {r['seed']}: steps {r['steps']} ({r['weights']} weights), skills {r['skills_used']}, "
               f"segments {r['segments'][:8]}")
+        if r["repertoire"]:
+            rep = r["repertoire"]
+            print(f"    repertoire (≤ {rep['depth']} skills from rest): fastest {rep['fastest']}; nodes covering "
+                  f"{ {t: v['nodes'] for t, v in rep['nodes_covering'].items()} } of {rep['graph_nodes']}")
     print(f"median steps {summary['median_steps']}; within 30 with >= 3 skills: "
           f"{summary['any_within_30_with_3_skills']}; wrote {out}")
     return summary

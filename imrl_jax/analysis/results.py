@@ -1,4 +1,5 @@
-"""Statistics of results: mean and standard error over seeds. Results folders: `imrl_jax.files`."""
+"""Statistics of results: mean and standard error over seeds, bootstrap confidence intervals. Results folders:
+`imrl_jax.files`."""
 
 from __future__ import annotations
 
@@ -17,3 +18,21 @@ def mean_sem(x: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
         mean = np.nanmean(x, axis=axis)
         sem = np.nanstd(x, axis=axis, ddof=1) / np.sqrt(np.maximum(n, 1))
     return mean, np.where(n == 1, 0.0, sem)
+
+
+def bootstrap_ci(x, level: float = 0.95, n_resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the mean of the finite entries of x (1-D, e.g. one value per seed), with
+    scipy.stats.bootstrap. One finite value gives (x, x); none gives (NaN, NaN)."""
+    from scipy import stats
+
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    v = np.asarray(x, dtype=np.float64).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan")
+    if v.size == 1 or np.all(v == v[0]):
+        return float(v[0]), float(v[0])
+    res = stats.bootstrap((v,), np.mean, confidence_level=level, n_resamples=n_resamples, method="percentile",
+                          random_state=np.random.default_rng(seed))
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
