@@ -82,6 +82,10 @@ def test_assess_counts_only_visited_valleys():
     keep = valleys < 2
     d = assess(labels[keep], np.asarray([10, 11]), [(10, 11), (11, 10)], valleys[keep], 2)
     assert d["visited"] == [0, 1] and d["exact"]
+    # the share against every valley of the layout counts only seeds that found all four
+    full = assess(labels, np.arange(10, 14), skills, valleys, 2)
+    summary = summarise([d, full])
+    assert summary["exact_share"] == 1.0 and summary["exact_all_share"] == 0.5
 
 
 def test_assess_and_summarise_reject_bad_input():

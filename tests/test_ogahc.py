@@ -3,6 +3,7 @@ across invocations, and the multi-valley acceptance test."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -11,12 +12,15 @@ import pytest
 import scipy.sparse as sp
 
 from imrl_jax.graph.ogahc import (
+    BOUNDARY_SHARE,
     DEFAULT_PSI,
     Partition,
+    cluster_centres,
     cluster_counts,
     node_cluster,
     ogahc,
     relative_neighbours,
+    relative_neighbours_by_distance,
     skills,
     wilson_upper,
 )
@@ -588,3 +592,83 @@ def test_skills_prune_drops_a_weak_diagonal():
         ogahc(g, "random_walk", prune="yes")
     with pytest.raises(TypeError, match="undo_splits"):
         ogahc(g, "random_walk", undo_splits=1)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_relative_neighbours_by_distance_of_a_grid_are_its_edges(n):
+    cells = [(i, j) for j in range(n) for i in range(n)]
+    centres = {a: np.array(c, dtype=np.float64) + 0.01 * np.sin(a) for a, c in enumerate(cells)}  # jittered grid
+    every = {(a, b): 1.0 for a in range(n * n) for b in range(a + 1, n * n)}
+    want = {(a, b) for a, b in every if abs(cells[a][0] - cells[b][0]) + abs(cells[a][1] - cells[b][1]) == 1}
+    assert set(relative_neighbours_by_distance(every, centres)) == want
+    # a pair the evidence does not join stays out whatever the geometry
+    assert (0, 1) not in relative_neighbours_by_distance({(0, 2): 1.0}, centres)
+
+
+def test_relative_neighbours_by_distance_matches_reference():
+    rng = np.random.default_rng(5)
+    for _ in range(20):  # against the definition written as plain loops
+        k = 6
+        pts = rng.random((k, 3))
+        centres = {a: pts[a] for a in range(k)}
+        pairs = {(a, b): 1.0 for a in range(k) for b in range(a + 1, k) if rng.random() < 0.8}
+        want = {}
+        for (a, b), v in pairs.items():
+            dab = math.dist(pts[a], pts[b])
+            if all(max(math.dist(pts[a], pts[c]), math.dist(pts[c], pts[b])) >= dab
+                   for c in range(k) if c not in (a, b)):
+                want[(a, b)] = v
+        assert relative_neighbours_by_distance(pairs, centres) == want
+
+
+def test_skills_prune_by_centres_drops_a_strong_diagonal():
+    # four clusters at the corners of a unit square; the diagonal 0-3 is crossed more often than the sides 1-3 and
+    # 2-3 (as where the agent practised it), so the evidence keeps it and the centres drop it
+    sizes = (30, 30, 30, 30)
+    corners = {0: (0.0, 0.0), 1: (1.0, 0.0), 2: (0.0, 1.0), 3: (1.0, 1.0)}
+    counts = clique_counts(sizes, per_edge=2.0)
+    b = blocks_of(sizes)
+    for (x, y), k in {(0, 1): 6, (0, 2): 6, (1, 3): 3, (2, 3): 3, (0, 3): 5}.items():
+        for t in range(k):
+            counts[b[x][t], b[y][t]] += 1.0
+            counts[b[y][t], b[x][t]] += 1.0
+    nodes = np.concatenate([np.array(corners[v]) + 0.05 * np.random.default_rng(v).random((30, 2))
+                            for v in range(4)])
+    g = graph_from_counts(counts, nodes)
+    p = ogahc(g, "random_walk", min_cluster_size=20, min_skill_count=1, prune_by="centres")
+    assert p.n_clusters == 4
+    own = {int(p.labels[b[v][0]]): v for v in range(4)}
+    pairs = lambda sk: {(own[a], own[c]) for a, c in sk}  # noqa: E731
+    sides = {(0, 1), (1, 0), (0, 2), (2, 0), (1, 3), (3, 1), (2, 3), (3, 2)}
+    assert pairs(p.skills) == sides
+    by_evidence = pairs(skills(p, g, prune_by="evidence"))
+    assert (0, 3) in by_evidence and (1, 3) not in by_evidence  # 0-3 (5) beats 1-3 (3) through 0 (6 and 5)
+    centres = cluster_centres(p)
+    assert np.allclose(centres[[c for c, v in own.items() if v == 3][0]], np.array(corners[3]) + 0.025, atol=0.02)
+    with pytest.raises(ValueError, match="prune_by"):
+        ogahc(g, "random_walk", prune_by="geometry")
+
+
+def test_core_constraints_free_the_previous_boundary():
+    # a chain 0-1-2-3-4-5 of nodes; the previous partition put 0-2 in cluster A and 3-5 in B (both established
+    # at min_cluster_size 3): with core constraints nodes 2 and 3 (edges across A|B) hand on their identity but
+    # no constraint, the others stay bound
+    counts = np.zeros((6, 6))
+    for i in range(5):
+        counts[i, i + 1] = counts[i + 1, i] = 5.0
+    nodes = np.stack([np.arange(6) * 0.1, np.zeros(6)], axis=1)
+    g = graph_from_counts(counts, nodes)
+    first = ogahc(g, "random_walk", psi=-0.9, min_cluster_size=3)  # nothing merges: singletons
+    prev = dataclasses.replace(first, labels=np.array([7, 7, 7, 8, 8, 8]), established=np.array([7, 8]))
+    prev = dataclasses.replace(prev, boundary=np.array([False, False, True, True, False, False]))
+    bound = ogahc(g, "random_walk", previous=prev, min_cluster_size=3)
+    assert bound.prelabels.tolist() == [7, 7, 7, 8, 8, 8]
+    free = ogahc(g, "random_walk", previous=prev, min_cluster_size=3, core_constraints=True)
+    assert free.prelabels.tolist() == [7, 7, -1, -1, 8, 8]
+    # the partition records its own boundary: nodes with an edge to another cluster
+    lab = free.labels
+    for i in range(6):
+        tot = sum(counts[i, j] + counts[j, i] for j in range(6))
+        cross = sum(counts[i, j] + counts[j, i] for j in range(6) if lab[j] != lab[i])
+        assert free.boundary[i] == (cross > 0 and cross >= BOUNDARY_SHARE * tot)
+    assert free.boundary.any() and not free.boundary.all()

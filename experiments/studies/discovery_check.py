@@ -180,7 +180,8 @@ def main(argv=None):
         name = "discovery" if t == args.steps else f"discovery_{t}"
         rep = write(out, name, seeds, records[t], args.n_valleys, args.min_purity, cfg.ogahc.min_cluster_size)
         report["steps"][str(t)] = rep
-        print(f"\n== step {t}: exact skill set on {rep['exact_share']:.0%} of {rep['n_seeds']} seeds, clusters "
+        print(f"\n== step {t}: exact skill set with every valley found on {rep['exact_all_share']:.0%} of "
+              f"{rep['n_seeds']} seeds (exact for the visited valleys on {rep['exact_share']:.0%}), clusters "
               f"right on {rep['clusters_ok_share']:.0%}, a non-adjacent skill on {rep['nonadjacent_seeds']}; causes "
               + ", ".join(f"{k} {v}" for k, v in rep["causes"].items()))
         for d in rep["per_seed"]:

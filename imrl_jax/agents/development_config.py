@@ -20,7 +20,7 @@ from imrl_jax.config import (
 )
 from imrl_jax.envs.multivalley import MultiValley
 from imrl_jax.graph.ifige import IFIGEConfig
-from imrl_jax.graph.ogahc import LINKAGES
+from imrl_jax.graph.ogahc import LINKAGES, PRUNE_BY
 from imrl_jax.graph.ogahc import _check_psi as check_psi
 from imrl_jax.learn import options
 from imrl_jax.learn.options import OptionConfig
@@ -47,6 +47,13 @@ class OGAHCConfig:
     skill_ratio: float = 0.0
     prune: bool = True
     undo_splits: bool = False  # [D] splits the current graph contradicts are undone (docs/ogahc.md)
+    # [D] (docs/ogahc.md) relative neighbours judged by the distances of the cluster centres, not by the crossings
+    # counted so far (those follow how often the agent practised a pair, and keep contacts of early, ragged
+    # partitions); §4.1.1: one skill per pair of adjacent valleys
+    prune_by: str = "centres"
+    # [D] (docs/ogahc.md) §3.2.2 constraints only from nodes inside a previous cluster: a boundary drawn on an
+    # earlier, sparser graph is redrawn on the current one
+    core_constraints: bool = True
 
     def __post_init__(self):
         name = "OGAHCConfig"
@@ -64,6 +71,8 @@ class OGAHCConfig:
         check_range(name, "skill_ratio", self.skill_ratio, lo=0.0, hi=1.0)
         check_bool(name, "prune", self.prune)
         check_bool(name, "undo_splits", self.undo_splits)
+        check_choice(name, "prune_by", self.prune_by, PRUNE_BY)
+        check_bool(name, "core_constraints", self.core_constraints)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,6 +36,7 @@ from imrl_jax.graph.transition_graph import TransitionGraph
 
 LINKAGES = ("random_walk", "mean_shortest_path")
 READINGS = ("wilson", "count", "node_mean")
+PRUNE_BY = ("evidence", "centres")  # what the relative-neighbour skill pruning compares (`skills`)
 
 # Paper's ψ: §4.1.2 (multi-valley, random-walk crossing) and §4.2.2 (octopus, mean shortest path). Under our default
 # "wilson" reading the paper's −0.075 gives the four valleys (docs/ogahc.md), so the defaults are the paper's values.
@@ -53,6 +54,10 @@ DEFAULT_Z = 3.0  # [D] docs/ogahc.md: Wilson bound with z = 3
 DEFAULT_MIN_SKILL_COUNT = 10
 DEFAULT_SKILL_RATIO = 0.0
 DEFAULT_PRUNE = True
+# [D] (docs/ogahc.md) with core constraints, a node is on a cluster boundary when at least this share of its exemplar
+# edges (in and out) join it to another cluster: 0.3 kept more seeds right at 50 000 and at 150 000 steps than any
+# crossing edge (0)
+BOUNDARY_SHARE = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +77,8 @@ class Partition:
     evidence: the same including this invocation's graph (what the next invocation inherits).
     skills: this partition's skills (sorted (source, target) pairs), = `skills(partition, graph)` on its graph.
     min_skill_count, skill_ratio: the rule these skills were computed with (see `skills`).
+    boundary: (n,) bool, the nodes with ≥ BOUNDARY_SHARE of their exemplar edges (in and out) to or from a node of
+        another cluster (the nodes that hand on no constraint under `core_constraints`).
     """
 
     labels: np.ndarray
@@ -91,6 +98,8 @@ class Partition:
     min_skill_count: float = 1.0
     skill_ratio: float = 0.0
     prune: bool = False
+    prune_by: str = "evidence"
+    boundary: np.ndarray | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -163,8 +172,9 @@ def _check_psi(linkage: str, psi: float) -> float:
     return psi
 
 
-def _prelabel(graph: TransitionGraph, previous: Partition | None, zeta: float):
-    """Per current node: (inherited identity or -1, constraint label or -1)."""
+def _prelabel(graph: TransitionGraph, previous: Partition | None, zeta: float, core: bool = False):
+    """Per current node: (inherited identity or -1, constraint label or -1). With `core`, a node whose nearest
+    previous node lay on a cluster boundary inherits an identity but no constraint."""
     n = graph.n_nodes
     inherit = np.full(n, -1, dtype=np.int64)
     if previous is None or previous.n_nodes == 0 or n == 0:
@@ -182,7 +192,20 @@ def _prelabel(graph: TransitionGraph, previous: Partition | None, zeta: float):
     near = dist <= zeta
     inherit[near] = previous.labels[idx[near]]
     constraint = np.where(np.isin(inherit, previous.established), inherit, -1)
+    if core and previous.boundary is not None:
+        constraint[near & previous.boundary[idx]] = -1
     return inherit, constraint
+
+
+def _boundary(labels: np.ndarray, counts) -> np.ndarray:
+    """(n,) bool: nodes with at least BOUNDARY_SHARE of their exemplar edges, in and out, to or from a node of
+    another cluster."""
+    coo = sp.coo_matrix(counts)
+    cross = (labels[coo.row] != labels[coo.col]).astype(np.float64) * coo.data
+    n = labels.shape[0]
+    tot = np.bincount(coo.row, coo.data, n) + np.bincount(coo.col, coo.data, n)
+    cr = np.bincount(coo.row, cross, n) + np.bincount(coo.col, cross, n)
+    return (cr >= BOUNDARY_SHARE * tot) & (cr > 0)
 
 
 # --------------------------------------------------------------------------------------------------- agglomeration
@@ -342,6 +365,8 @@ def ogahc(
     skill_ratio: float | None = None,
     undo_splits: bool = False,
     prune: bool = DEFAULT_PRUNE,
+    core_constraints: bool = False,
+    prune_by: str = "evidence",
 ) -> Partition:
     """Partition `graph`'s nodes so that no cluster's inner linkage exceeds ψ (greedy bottom-up).
 
@@ -361,7 +386,9 @@ def ogahc(
         raise ValueError(f"unknown linkage {linkage!r}; choose one of {LINKAGES}")
     if reading not in READINGS:
         raise ValueError(f"unknown random_walk reading {reading!r}; choose one of {READINGS}")
-    for name, flag in (("undo_splits", undo_splits), ("prune", prune)):
+    if prune_by not in PRUNE_BY:
+        raise ValueError(f"unknown prune_by {prune_by!r}; choose one of {PRUNE_BY}")
+    for name, flag in (("undo_splits", undo_splits), ("prune", prune), ("core_constraints", core_constraints)):
         if not isinstance(flag, bool | np.bool_):
             raise TypeError(f"{name} must be a bool, got {flag!r}")
     z = float(z)
@@ -383,7 +410,7 @@ def ogahc(
     _check_graph(graph)
 
     n = graph.n_nodes
-    inherit, constraint = _prelabel(graph, previous, zeta)
+    inherit, constraint = _prelabel(graph, previous, zeta, core_constraints)
     counts = np.asarray(sp.csr_matrix(graph.counts).toarray(), dtype=np.float64)
     weights = None
     dist = None
@@ -423,6 +450,8 @@ def ogahc(
         min_skill_count=float(min_skill_count),
         skill_ratio=float(skill_ratio),
         prune=bool(prune),
+        prune_by=prune_by,
+        boundary=_boundary(labels, graph.counts),
     )
     ev = _evidence(part, graph, history=True)
     return dataclasses.replace(part, evidence=ev, skills=tuple(skills(part, graph)))
@@ -458,6 +487,7 @@ def skills(
     ratio: float | None = None,
     history: bool = True,
     prune: bool | None = None,
+    prune_by: str | None = None,
 ) -> list[tuple[int, int]]:
     """Skill prototypes (paper §3.2.2): (source, target) for each ordered pair of distinct established clusters that
     are joined: their pooled exemplar transitions (both directions; with `history`, summed over the invocations
@@ -481,8 +511,14 @@ def skills(
         strongest[b] = max(strongest.get(b, 0.0), c)
     kept = {(a, b): c for (a, b), c in ev.items()
             if c >= float(min_count) and c >= float(ratio) * max(strongest[a], strongest[b])}
+    prune_by = partition.prune_by if prune_by is None else prune_by
+    if prune_by not in PRUNE_BY:
+        raise ValueError(f"unknown prune_by {prune_by!r}; choose one of {PRUNE_BY}")
     if partition.prune if prune is None else prune:
-        kept = relative_neighbours(kept)
+        if prune_by == "evidence":
+            kept = relative_neighbours(kept)
+        else:
+            kept = relative_neighbours_by_distance(kept, cluster_centres(partition))
     return sorted([(a, b) for a, b in kept] + [(b, a) for a, b in kept])
 
 
@@ -497,6 +533,25 @@ def relative_neighbours(strength: dict) -> dict:
     ids = sorted({x for ab in strength for x in ab})
     return {(a, b): v for (a, b), v in strength.items()
             if not any(min(s(a, c), s(c, b)) > v for c in ids if c != a and c != b)}
+
+
+def cluster_centres(partition: Partition) -> dict[int, np.ndarray]:
+    """{identity: mean node position} of the established clusters (scaled state units)."""
+    nodes = np.asarray(partition.nodes, dtype=np.float64)
+    return {int(c): nodes[partition.labels == c].mean(axis=0) for c in np.asarray(partition.established)
+            if np.any(partition.labels == c)}
+
+
+def relative_neighbours_by_distance(pairs: dict, centres: dict) -> dict:
+    """Keep a pair {a, b} unless some third cluster's centre c lies nearer to both centres than they lie to each
+    other (max(d(a, c), d(c, b)) < d(a, b)): the relative neighbourhood graph of the cluster centres [D]. Unlike
+    the evidence reading, it does not depend on how often the agent crossed between the clusters."""
+    ids = sorted(centres)
+    def d(a, b):
+        return float(np.linalg.norm(centres[a] - centres[b]))
+
+    return {(a, b): v for (a, b), v in pairs.items()
+            if not any(max(d(a, c), d(c, b)) < d(a, b) for c in ids if c != a and c != b)}
 
 
 def cluster_counts(partition: Partition, graph: TransitionGraph) -> np.ndarray:
