@@ -1,14 +1,18 @@
 """The lane (or seed) axis of a jitted chunk sharded over the devices gives the numbers of one device, bit for bit:
 with two CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, set before jax is imported, so in a
 subprocess) the task phase's lanes (`runtime.lanes.lane_sharding` in `run_lanes`) and a development run's seeds
-(`agents.development.seed_sharding`) are placed on both devices and every array equals the one-device run's."""
+(`agents.development.seed_sharding`) are placed on both devices and every array equals the one-device run's (run in
+the test process while the two-device child runs; tests/test_kill_resume.py compiles the same skill-agent and
+development programs there)."""
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 
 TESTS = Path(__file__).resolve().parent
@@ -16,42 +20,52 @@ TESTS = Path(__file__).resolve().parent
 CHILD = r"""
 import json, sys
 sys.path.insert(0, sys.argv[1])
-import jax
-import numpy as np
-from configs import flat_config, task_config
-from test_kill_resume import DEV
-from test_tasks import handmade_snapshot
-from imrl_jax.agents.development import run_development, seed_sharding
-from imrl_jax.envs.multivalley import EnvParams
-from imrl_jax.runtime import lanes as L
-from imrl_jax.runtime import tasks as RT
-
-out = {"devices": len(jax.devices())}
-placed = []
-real = L.lane_sharding
-def spy(n):
-    f = real(n)
-    def place(tree):
-        tree = f(tree)
-        placed.append(len({d for x in jax.tree.leaves(tree) for d in x.devices()}))
-        return tree
-    return place
-L.lane_sharding = spy
-env = EnvParams(max_steps_in_episode=300)
-sk = RT.run_tasks_batch(task_config(n_episodes=6, env=env, chunk_steps=150),
-                        [(handmade_snapshot(2), [0, 1], [0, 1])], ["a"], progress=False)[0]
-fl = RT.run_flat(flat_config(n_episodes=6, env=env, chunk_steps=150), [0, 1, 2, 3], progress=False)
-out["lane_devices"] = max(placed)
-x = jax.numpy.zeros((2, 3))
-out["seed_devices"] = len(seed_sharding(2)(x).devices())
-import dataclasses
-dev = run_development(dataclasses.replace(DEV, total_steps=2_000, snapshot_steps=(), graph_steps=()), seeds=[0, 1],
-                      progress=False)
-for name, r in (("skills", sk), ("flat", fl)):
-    out[name] = {k: np.asarray(getattr(r, k)).tolist() for k in ("steps_per_episode", "tasks", "solved")}
-out["dev"] = {k: np.asarray(v).tolist() for k, v in dev.metrics.items()}
-print("RESULT" + json.dumps(out))
+import test_sharding as T
+print("RESULT" + json.dumps(T.results()))
 """
+
+
+def results() -> dict:
+    """The task phase (skill agent, flat agent) and a development run on the devices there are, with the number of
+    devices the lanes and seeds were placed on, as JSON data."""
+    from configs import flat_config, task_config
+    from test_kill_resume import DEV
+    from test_tasks import handmade_snapshot
+
+    from imrl_jax.agents.development import run_development, seed_sharding
+    from imrl_jax.envs.multivalley import EnvParams
+    from imrl_jax.runtime import lanes as L
+    from imrl_jax.runtime import tasks as RT
+
+    out = {"devices": len(jax.devices())}
+    placed = []
+    real = L.lane_sharding
+
+    def spy(n):
+        f = real(n)
+
+        def place(tree):
+            tree = f(tree)
+            placed.append(len({d for x in jax.tree.leaves(tree) for d in x.devices()}))
+            return tree
+        return place
+
+    L.lane_sharding = spy
+    try:
+        env = EnvParams(max_steps_in_episode=300)
+        sk = RT.run_tasks_batch(task_config(n_episodes=6, env=env, chunk_steps=150),
+                                [(handmade_snapshot(2), [0, 1], [0, 1])], ["a"], progress=False)[0]
+        fl = RT.run_flat(flat_config(n_episodes=6, env=env, chunk_steps=150), [0, 1, 2, 3], progress=False)
+    finally:
+        L.lane_sharding = real
+    out["lane_devices"] = max(placed)
+    out["seed_devices"] = len(seed_sharding(2)(jax.numpy.zeros((2, 3))).devices())
+    dev = run_development(dataclasses.replace(DEV, total_steps=2_000, snapshot_steps=(), graph_steps=()),
+                          seeds=[0, 1], progress=False)
+    for name, r in (("skills", sk), ("flat", fl)):
+        out[name] = {k: np.asarray(getattr(r, k)).tolist() for k in ("steps_per_episode", "tasks", "solved")}
+    out["dev"] = {k: np.asarray(v).tolist() for k, v in dev.metrics.items()}
+    return json.loads(json.dumps(out))  # as the child's JSON gives it
 
 
 def _start(devices: int) -> subprocess.Popen:
@@ -70,9 +84,15 @@ def _result(proc: subprocess.Popen) -> dict:
 
 
 def test_lanes_and_seeds_sharded_over_two_devices_give_the_numbers_of_one():
-    procs = [_start(1), _start(2)]  # side by side: each is mostly a single-threaded compile
+    procs = [_start(2)]  # beside the one-device run: each is mostly a single-threaded compile
     try:
-        one, two = (_result(p) for p in procs)
+        # one device: in this process where it has one (its programs may be compiled already), else a child
+        if jax.device_count() == 1:
+            one = results()
+        else:
+            procs.append(_start(1))
+            one = _result(procs[-1])
+        two = _result(procs[0])
     finally:
         for p in procs:
             if p.poll() is None:
