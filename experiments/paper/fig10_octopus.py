@@ -2,7 +2,9 @@
 developmental period, options learning on) against the flat tanh-linear policy evolved by the (16+40)-ES; mean ±
 SEM and 95 % CIs over seeds; the flat agent extended until it catches up (within 10 % of the skill agent's end) or
 --flat-max episodes. Writes fig10_octopus.png, summary.json (the paper's statements beside the measured numbers)
-and lanes.npz (the skill lanes' final states, which fig9_octopus.py replays greedily) to --out.
+and lanes.npz (the skill lanes' final states, which fig9_octopus.py replays greedily) to --out. An interrupted
+run continues: the skill lanes and the flat learner write checkpoints to --out every 5 minutes, and finished skill
+lanes (lanes.npz of the same config, lanes and snapshot) are reused.
 
     .venv/bin/python experiments/paper/fig10_octopus.py [--snapshot results/octopus_development/snapshot_50000.npz]
         [--seeds 0 ... 9] [--episodes 1000] [--flat-max 2000] [--max-steps 1000] [--out results/fig10_octopus]
@@ -14,6 +16,8 @@ and lanes.npz (the skill lanes' final states, which fig9_octopus.py replays gree
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import logging
 import os
 import time
@@ -46,6 +50,17 @@ PAPER = {
 }
 
 
+def finished_lanes(path: Path, signature: dict, template):
+    """The lanes of a finished skill phase saved at `path` for this signature, else None."""
+    if not path.exists():
+        return None
+    arrays = files.read_npz(path)
+    if "signature" not in arrays or json.loads(str(arrays["signature"])) != json.loads(json.dumps(signature)):
+        return None
+    return files.tree_from_arrays(template, {k[5:]: v for k, v in arrays.items() if k.startswith("lane/")},
+                                  name=str(path))
+
+
 def main(argv=None):
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -68,6 +83,9 @@ def main(argv=None):
     cfg = OctopusTaskConfig(n_episodes=args.episodes, max_steps=args.max_steps, targets=tuple(args.targets),
                             chunk_steps=min(2_000, args.episodes * args.max_steps))
     agent, lanes, tables, spec = lanes_from_snapshot(snapshot, args.targets, args.seeds, cfg)
+    # what names this run's skill lanes: a rerun continues from its checkpoint or reuses finished lanes
+    signature = {"config": cfg.to_dict(), "spec": [list(x) for x in spec], "snapshot": str(snapshot),
+                 "snapshot_sha256": hashlib.sha256(snapshot.read_bytes()).hexdigest()}
 
     def progress(st):
         ep = np.asarray(st.episodes)
@@ -76,13 +94,19 @@ def main(argv=None):
         log.info("[fig10 skills] episodes %d..%d of %d; recent return %.2f (%.0f s)", ep.min(), ep.max(),
                  args.episodes, np.nanmean(last), time.perf_counter() - t0)
 
-    lanes = agent.run(lanes, tables, progress)
+    out.mkdir(parents=True, exist_ok=True)
+    done = finished_lanes(out / "lanes.npz", signature, lanes)
+    if done is not None:
+        lanes = done
+        log.info("[fig10 skills] reusing the finished lanes of %s", out / "lanes.npz")
+    else:
+        lanes = agent.run(lanes, tables, progress, checkpoint=out / "skills_checkpoint.npz", signature=signature)
+        files.write_npz(out / "lanes.npz", {**{f"lane/{k}": v for k, v in files.tree_arrays(lanes).items()},
+                                            "spec_target": np.asarray([t for t, _ in spec]),
+                                            "spec_seed": np.asarray([s for _, s in spec]),
+                                            "signature": np.asarray(json.dumps(signature, sort_keys=True))})
     t_skill = time.perf_counter() - t0
     skill = np.asarray(lanes.returns).reshape(len(args.targets), len(args.seeds), -1)
-    out.mkdir(parents=True, exist_ok=True)
-    files.write_npz(out / "lanes.npz", {**{f"lane/{k}": v for k, v in files.tree_arrays(lanes).items()},
-                                        "spec_target": np.asarray([t for t, _ in spec]),
-                                        "spec_seed": np.asarray([s for _, s in spec])})
 
     skill_final = fig10.smooth(skill).mean(1)[:, -fig10.FINAL:].mean(1)  # per target
 
@@ -94,7 +118,7 @@ def main(argv=None):
 
     t1 = time.perf_counter()
     fr = run_flat(OctopusFlatConfig(n_episodes=-(-args.flat_max // 40) * 40, max_steps=args.max_steps),
-                  args.targets, args.seeds, flat_progress)
+                  args.targets, args.seeds, flat_progress, checkpoint=out / "flat_checkpoint.npz")
     t_flat = time.perf_counter() - t1
     flat = fr["returns"].reshape(len(args.targets), len(args.seeds), -1)
 

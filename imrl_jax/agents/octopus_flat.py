@@ -18,12 +18,14 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imrl_jax import files
 from imrl_jax.config import check_bool, check_int, check_range, from_dict, to_dict
 from imrl_jax.envs.octopus import TARGETS, OctopusArm
 from imrl_jax.envs.scaling import scale
@@ -88,11 +90,17 @@ def episode_returns(env: OctopusArm, thetas: jax.Array, targets: jax.Array, max_
 
 
 def run_flat(config: OctopusFlatConfig, targets: Sequence[str], seeds: Sequence[int],
-             progress: Callable[[int, np.ndarray], bool | None] | None = None) -> dict[str, Any]:
+             progress: Callable[[int, np.ndarray], bool | None] | None = None,
+             checkpoint: str | Path | None = None, checkpoint_every_s: float = 300.0) -> dict[str, Any]:
     """The flat learner on every (target, seed) lane at once: returns (lanes, n_episodes) float32 and lengths
     (int32) of the episodes in evaluation order, the lanes' (target, seed), the best parents' fitness per
     generation (lanes, generations) and the wall time. progress(generation, returns so far) after each; True from
-    it stops the run there (Fig. 10 extends the flat run only until it catches up)."""
+    it stops the run there (Fig. 10 extends the flat run only until it catches up).
+
+    With `checkpoint` (a file path) the ES states and the returns so far are written there at most every
+    `checkpoint_every_s` seconds and a call that finds the file continues after its last generation (the same
+    numbers as an uninterrupted run: generation g's keys depend on g only); another run's file raises
+    `files.FileFormatError`. The file is deleted when the run ends."""
     env = OctopusArm()
     esp = config.es_params
     lanes = [(t, int(s)) for t in targets for s in seeds]
@@ -108,7 +116,17 @@ def run_flat(config: OctopusFlatConfig, targets: Sequence[str], seeds: Sequence[
     n_gen = config.n_episodes // esp.lam
     rets, lens, best = [], [], []
     t0 = time.perf_counter()
-    for g in range(n_gen):
+    start, before = 0, 0.0
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    signature = {"config": config.to_dict(), "lanes": [list(x) for x in lanes]}
+    if ckpt is not None and ckpt.exists():
+        saved_state, states = files.read_checkpoint(ckpt, signature, template=states)
+        states = jax.tree.map(jnp.asarray, states)
+        start, before = int(saved_state["generations"]), float(saved_state["wall_s"])
+        rets, lens, best = ([np.asarray(saved_state[k])[:, g] for g in range(start)]
+                            for k in ("returns", "lengths", "best"))  # (lanes, G, ...) back to per-generation
+    saved = time.perf_counter()
+    for g in range(start, n_gen):
         x, states = ask(fold(keys, g + 1), states)
         r, n = evaluate(x.reshape(-1, n_w), jnp.repeat(pts, esp.lam, axis=0))
         r, n = r.reshape(len(lanes), esp.lam), n.reshape(len(lanes), esp.lam)
@@ -116,7 +134,14 @@ def run_flat(config: OctopusFlatConfig, targets: Sequence[str], seeds: Sequence[
         rets.append(np.asarray(r))
         lens.append(np.asarray(n))
         best.append(np.asarray(states.fitness[:, 0]))
+        if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s:
+            files.write_checkpoint(ckpt, signature, {
+                "generations": g + 1, "wall_s": before + time.perf_counter() - t0,
+                "returns": np.stack(rets, 1), "lengths": np.stack(lens, 1), "best": np.stack(best, 1)}, tree=states)
+            saved = time.perf_counter()
         if progress is not None and progress(g, np.concatenate(rets, axis=1)):
             break
+    if ckpt is not None and ckpt.exists():
+        ckpt.unlink()
     return {"lanes": lanes, "returns": np.concatenate(rets, axis=1), "lengths": np.concatenate(lens, axis=1),
-            "best": np.stack(best, 1), "wall_s": time.perf_counter() - t0}
+            "best": np.stack(best, 1), "wall_s": before + time.perf_counter() - t0}

@@ -20,6 +20,7 @@ batch-last fast path.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -226,12 +227,28 @@ class OctopusSkillAgent:
     def run_chunk(self, st: LaneState, tables: SkillTable) -> LaneState:
         return self._chunk(st, tables)
 
-    def run(self, st: LaneState, tables: SkillTable, progress=None) -> LaneState:
-        """Chunks until every lane has its episodes (`progress(lanes)` after each chunk, if given)."""
+    def run(self, st: LaneState, tables: SkillTable, progress=None, checkpoint: str | Path | None = None,
+            signature=None, checkpoint_every_s: float = 300.0) -> LaneState:
+        """Chunks until every lane has its episodes (`progress(lanes)` after each chunk, if given).
+
+        With `checkpoint` (a file path) the lanes are written there at most every `checkpoint_every_s` seconds and
+        a call that finds the file continues from it; the chunks are deterministic, so the result equals an
+        uninterrupted run's. `signature` (JSON data naming the run) must match the saved one (another run's file
+        raises `files.FileFormatError`); the file is deleted when the run finishes."""
+        ckpt = Path(checkpoint) if checkpoint is not None else None
+        if ckpt is not None and ckpt.exists():
+            _, st = files.read_checkpoint(ckpt, signature, template=st)
+            st = jax.tree.map(jnp.asarray, st)
+        saved = time.perf_counter()
         while int(jnp.min(st.episodes)) < self.config.n_episodes:
             st = self.run_chunk(st, tables)
+            if ckpt is not None and time.perf_counter() - saved >= checkpoint_every_s:
+                files.write_checkpoint(ckpt, signature, {"episodes": np.asarray(st.episodes)}, tree=st)
+                saved = time.perf_counter()
             if progress is not None:
                 progress(st)
+        if ckpt is not None and ckpt.exists():
+            ckpt.unlink()
         return st
 
     # ------------------------------------------------------------------ Fig. 9
