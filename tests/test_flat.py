@@ -97,6 +97,28 @@ def test_one_step_is_the_q_learning_update():
     np.testing.assert_array_equal(np.asarray(new.w)[other], np.asarray(st.w)[other])
 
 
+@pytest.mark.parametrize("terminal", [False, True])
+def test_timeout_terminal_drops_the_bootstrap_at_a_timeout(terminal):
+    """Values from −100 and a 3-step episode cap: a bootstrapped target is −1 + γ·(−100) = −100, the initial value,
+    so nothing changes; with timeout_terminal the step that times out reaches r = −1 (lr 1 reaches the target)."""
+    cfg = flat_config(n_episodes=2, chunk_steps=10, timeout_terminal=terminal, init_value=-100.0,
+                      env=EnvParams(max_steps_in_episode=3))
+    agent = FlatAgent(cfg)
+    step = jax.jit(agent.step)
+    st = step(step(agent.init(jax.random.PRNGKey(3))))
+    task = int(st.env_state.task)
+    new = step(st)
+    assert int(st.record.count) == 0 and int(new.record.count) == 1  # the third step timed out
+    q_before = np.asarray(cmac.q_values(st.w_cmac, st.w, st.s, task))
+    q_after = np.asarray(cmac.q_values(st.w_cmac, new.w, st.s, task))
+    np.testing.assert_allclose(q_before, -100.0, atol=1e-3)
+    changed = np.flatnonzero(~np.isclose(q_before, q_after, atol=1e-3))
+    if terminal:
+        assert len(changed) == 1 and q_after[changed[0]] == pytest.approx(-1.0, abs=1e-4)
+    else:
+        assert len(changed) == 0
+
+
 def test_vmap_gives_the_numbers_of_a_single_lane():
     cfg = flat_config(n_episodes=3, chunk_steps=500, env=EnvParams(max_steps_in_episode=500))
     both = run_flat(cfg, seeds=[4, 5], progress=False)

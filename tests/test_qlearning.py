@@ -46,6 +46,20 @@ def test_smdp_incremental_and_closed_forms_match_reference(rewards, next_q, mask
     assert float(ql.smdp_target_closed(jnp.asarray(rewards), GAMMA, q, terminated, m)) == pytest.approx(want, rel=1e-5)
 
 
+@pytest.mark.parametrize("rewards,next_q,mask,terminated", CASES)
+def test_discount_once_sums_raw_rewards_and_discounts_the_bootstrap_once(rewards, next_q, mask, terminated):
+    """MMLF's target between two decisions: Σ r + γ max Q (a plain reference)."""
+    avail = [q for q, m in zip(next_q, mask, strict=True) if m]
+    want = sum(rewards) + (0.0 if terminated else GAMMA * (max(avail) if avail else 0.0))
+    acc, _ = jax.lax.scan(lambda a, r: (ql.smdp_accumulate(a, r, GAMMA, discount_once=True), None),
+                          ql.smdp_start(), jnp.asarray(rewards))
+    assert int(acc.steps) == len(rewards)
+    got = float(ql.smdp_target(acc, jnp.asarray(next_q), terminated, jnp.asarray(mask)))
+    assert got == pytest.approx(want, rel=1e-5)
+    if len(rewards) > 1 and not terminated:  # the two readings differ once an option runs for several steps
+        assert got != pytest.approx(py_smdp(rewards, next_q, mask, terminated), rel=1e-5)
+
+
 def test_smdp_one_step_equals_one_step_target():
     acc = ql.smdp_accumulate(ql.smdp_start(), -1.0, GAMMA)
     q = jnp.array([3.0, -4.0])

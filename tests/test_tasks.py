@@ -375,7 +375,8 @@ def test_vmap_gives_the_numbers_of_a_single_lane(two_lanes):
 
 
 @pytest.mark.parametrize("over, pairs, few", [([], ADJACENT, 2), ([], ADJACENT, 1),
-                                              (["protocol.timeout_reset=true", "options.trace_lambda=0.9"],
+                                              (["protocol.timeout_reset=true", "options.trace_lambda=0.9",
+                                                "protocol.timeout_terminal=true", "top_return=sum"],
                                                ADJACENT, 2),
                                               ([], [], 2)])
 def test_a_chunk_of_a_batch_equals_stepping_each_lane_by_hand(over, pairs, few, monkeypatch):

@@ -134,7 +134,8 @@ class FlatAgent:
         action = qlearning.epsilon_greedy_u(u[:n_a], q_s, q.epsilon)
         obs, env_state, reward, terminated, truncated, _ = self.env.step(st.key, st.env_state, action, self.params)
         s_next = scale(obs, self.bounds)
-        y = qlearning.one_step_target(reward, cmac.q_values(st.w_cmac, st.w, s_next, task), terminated, q.gamma)
+        terminal = terminated | (truncated & c.protocol.timeout_terminal)
+        y = qlearning.one_step_target(reward, cmac.q_values(st.w_cmac, st.w, s_next, task), terminal, q.gamma)
         trace = st.trace
         if trace is None:
             w = cmac.update(st.w_cmac, st.w, st.s, action, y, q.lr, task, q=q_s[action])

@@ -46,6 +46,10 @@ class PhaseConfig:
     # among those starting in its valley [D]; True = any task, the car reset to rest in its start floor (no lane
     # stays trapped where its skills cannot take it; docs/tasks.md)
     timeout_reset: bool = dataclasses.field(default=False, metadata={"added": True})
+    # §4.1.3 is silent on the value target at a timeout: False = it bootstraps (a timeout is not a terminal state)
+    # [D]; True = the target is the reward alone at every episode end, as the author's framework MMLF learns
+    # [variant, both agents; docs/tasks.md]
+    timeout_terminal: bool = dataclasses.field(default=False, metadata={"added": True})
 
     def __post_init__(self):
         name = "PhaseConfig"
@@ -59,8 +63,9 @@ class PhaseConfig:
         if self.n_valleys < 2:
             raise ValueError(f"{name}.n_valleys must be >= 2 (with one valley there are no tasks), got "
                              f"{self.n_valleys}")
-        if not isinstance(self.timeout_reset, bool):
-            raise TypeError(f"{name}.timeout_reset must be True or False, got {self.timeout_reset!r}")
+        for f in ("timeout_reset", "timeout_terminal"):
+            if not isinstance(getattr(self, f), bool):
+                raise TypeError(f"{name}.{f} must be True or False, got {getattr(self, f)!r}")
         m = self.max_total_steps
         if isinstance(m, bool) or not isinstance(m, int) or m < 0:
             raise ValueError(f"{name}.max_total_steps must be an integer >= 0, got {m!r}")

@@ -50,7 +50,7 @@ from imrl_jax.agents.protocol import (
     record_init,
 )
 from imrl_jax.agents.skills import Skills
-from imrl_jax.config import check_bool, check_ints, check_nested, check_range, to_dict
+from imrl_jax.config import check_bool, check_choice, check_ints, check_nested, check_range, to_dict
 from imrl_jax.envs.multivalley import EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac, options, qlearning, traces
@@ -72,6 +72,10 @@ class TaskConfig:
     # [D] True also offers the 4 primitives in a cluster from which no chain of skills reaches every valley (the
     # agent would be trapped there for good: docs/tasks.md). False = only where no skill is available.
     primitives_where_cut_off: bool = dataclasses.field(default=False, metadata={"added": True})
+    # [D] the top level's target: "smdp" = Σ γʲ r + γᵏ max Q (the options framework, Sutton et al. 1999, §3.1's
+    # SMDP Q-learning); "sum" = Σ r + γ max Q, raw rewards summed between two decisions and discounted once, as
+    # the author's framework MMLF does [variant; docs/tasks.md]
+    top_return: str = dataclasses.field(default="smdp", metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
 
@@ -86,6 +90,7 @@ class TaskConfig:
         check_range(name, "top_init_value", self.top_init_value)
         for f in ("learn_options", "primitives", "primitives_where_cut_off"):
             check_bool(name, f, getattr(self, f))
+        check_choice(name, "top_return", self.top_return, ("smdp", "sum"))
         try:
             options.trace_length(self.options, self.qlearning.gamma)  # λγ < 1: the trace must decay
         except ValueError as e:
@@ -379,7 +384,8 @@ class SkillAgent:
         `env_state` the same after the protocol; `found`: ((s', s_after), (cluster, node) of s_after) when the
         caller searched (the chunk does, for the whole batch), else None. Returns the lane state (top-level
         values untouched, `need_choice` = the choice ended) and what the top level's update needs: (state, ended,
-        s', terminated, c(s'), the task this step ran under: the protocol may have drawn the next)."""
+        s', terminal (a success, or any episode end with `timeout_terminal`), c(s'), the task this step ran
+        under: the protocol may have drawn the next)."""
         c = self.config
         q = c.qlearning
         table = skills.table
@@ -387,6 +393,7 @@ class SkillAgent:
         choice, task = st.choice, st.env_state.task
         is_skill = choice < self.n_options
         opt = jnp.where(is_skill, choice, options.EXPLORATION)
+        terminal = terminated | (truncated & c.protocol.timeout_terminal)  # what the top level's target reads
         # The search runs after the protocol: after a timeout with `timeout_reset` the car is elsewhere, and one
         # search per step serves the state the next step starts from.
         if found is None:
@@ -395,10 +402,10 @@ class SkillAgent:
         else:
             (s_next, s_after), (cluster_after, node_after) = found
         if self.skill_free:  # a primitive action is a choice of one step, and no skill learns
-            smdp = qlearning.smdp_accumulate(st.smdp, reward, q.gamma)
+            smdp = qlearning.smdp_accumulate(st.smdp, reward, q.gamma, c.top_return == "sum")
             ended = jnp.ones((), bool)
             st = st.replace(env_state=env_state, s=s_after, need_choice=ended, smdp=smdp, record=record)
-            return st, ended, s_next, terminated, st.cluster, task
+            return st, ended, s_next, terminal, st.cluster, task
         if c.protocol.timeout_reset:
             # The step that timed out learns as if s' were still in c(s): s' is one step from s, and this is one
             # step in 10⁴.
@@ -429,10 +436,10 @@ class SkillAgent:
                 option_w = traces.update(opt_cmac, st.option_w, trace, y_o - q_opt[action], lr_o)
 
         ended = jnp.where(is_skill, skill_ended, True) | terminated | truncated
-        smdp = qlearning.smdp_accumulate(st.smdp, reward, q.gamma)
+        smdp = qlearning.smdp_accumulate(st.smdp, reward, q.gamma, c.top_return == "sum")
         st = st.replace(env_state=env_state, s=s_after, cluster=cluster_after, node=node_after,
                         need_choice=ended, smdp=smdp, option_w=option_w, record=record, trace=trace)
-        return st, ended, s_next, terminated, cluster_next, task
+        return st, ended, s_next, terminal, cluster_next, task
 
     def _top_update(self, st: TaskState, skills: Skills, ended, s_next, terminated, cluster_next, task) -> jax.Array:
         """5. Top level: SMDP Q-learning on the external reward of `task` (the one the choice ran under), applied

@@ -59,10 +59,14 @@ def smdp_start() -> SMDPReturn:
                       steps=jnp.zeros((), jnp.int32))
 
 
-def smdp_accumulate(acc: SMDPReturn, reward, gamma: float) -> SMDPReturn:
-    """Add the reward of one more step of the running option."""
-    return SMDPReturn(ret=acc.ret + acc.discount * jnp.asarray(reward, jnp.float32),
-                      discount=acc.discount * gamma, steps=acc.steps + 1)
+def smdp_accumulate(acc: SMDPReturn, reward, gamma: float, discount_once: bool = False) -> SMDPReturn:
+    """Add the reward of one more step of the running option. discount_once (static): the raw rewards are summed
+    and the bootstrap discounted once, y = Σ r + γ max Q, as the TD agents of the author's framework MMLF do;
+    default the SMDP return Σ γʲ r + γᵏ max Q (Sutton et al. 1999)."""
+    r = jnp.asarray(reward, jnp.float32)
+    if discount_once:
+        return SMDPReturn(ret=acc.ret + r, discount=jnp.full_like(acc.discount, gamma), steps=acc.steps + 1)
+    return SMDPReturn(ret=acc.ret + acc.discount * r, discount=acc.discount * gamma, steps=acc.steps + 1)
 
 
 def smdp_target(acc: SMDPReturn, next_q, terminated, next_mask=None) -> jax.Array:
