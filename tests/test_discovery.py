@@ -151,3 +151,45 @@ def test_assess_names_the_first_cause():
     d = assess(merged, np.arange(10, 13), skills, valleys, 2, min_cluster_size=40)
     assert d["cause"] == "mixed" and d["nodes_per_valley"] == [50, 50, 50, 50]
     assert summarise([d, assess(labels, est, skills, valleys, 2)])["causes"]["mixed"] == 1
+
+
+def test_discovery_check_replay_reclusters_kept_graphs(tmp_path):
+    """Two valleys of 45 nodes (cliques) joined by three edges, kept at two discovery calls: the replay finds the two
+    valleys as two clusters and the two skills between them."""
+    from imrl_jax import files
+
+    rng = np.random.default_rng(0)
+    n = 45
+    nodes = np.concatenate([np.column_stack([0.25 + 0.05 * rng.random(n), 0.25 + 0.05 * rng.random(n),
+                                             0.5 + 0.1 * rng.random((n, 2))]),
+                            np.column_stack([0.75 + 0.05 * rng.random(n), 0.25 + 0.05 * rng.random(n),
+                                             0.5 + 0.1 * rng.random((n, 2))])]).astype(np.float32)
+    src, dst = [], []
+    for block in (range(n), range(n, 2 * n)):
+        for a in block:
+            for b in block:
+                if a != b:
+                    src.append(a)
+                    dst.append(b)
+    for t in range(3):
+        src += [t, n + t]
+        dst += [n + t, t]
+    run = tmp_path / "run"
+    run.mkdir()
+    arrays = {}
+    for step in (5000, 10000):
+        arrays[f"graph/{step}/0/nodes"] = nodes
+        arrays[f"graph/{step}/0/edges"] = np.array([src, dst], np.int32)
+        arrays[f"graph/{step}/0/edge_counts"] = np.ones(len(src), np.float32)
+    files.write_npz(run / files.METRICS_FILE, arrays)
+    files.write_json(run / files.CONFIG_FILE, {"seeds": [7]})
+    out = tmp_path / "out"
+    cmd = [sys.executable, str(ROOT / "experiments/studies/discovery_check.py"), "--replay", str(run), "--steps",
+           "10000", "--at", "5000", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "discovery.json").read_text())
+    d = rep["steps"]["10000"]["per_seed"][0]
+    assert d["seed"] == 7 and d["visited"] == [0, 1] and d["n_established"] == 2
+    assert d["skills"] == [[0, 1], [1, 0]] and d["exact"]
+    assert rep["source"].startswith("replay")

@@ -2,7 +2,8 @@
 
 Synthetic graphs shaped like IFIGE's: nodes uniform in [0, 1]^4, each node holds 25 exemplar transitions whose
 edges go to one of its 8 nearest nodes (so every row sums to 25 and the graph is locally dense). Timed: one call
-without history and one call with the previous partition (constraints), for both linkages.
+without history and one call with the previous partition (constraints), for both linkages, and for the random walk
+with the multi-valley agent's settings (core constraints, skills pruned by cluster centres).
 
     .venv/bin/python experiments/bench/bench_ogahc.py [--quick] [--repeats 3]
 """
@@ -53,13 +54,13 @@ def main():
     print(f"{'nodes':>6} {'linkage':>19} {'clusters':>8} {'first call s':>12} {'with previous s':>15}")
     for n in sizes:
         g = synthetic_graph(n)
-        for linkage, psi in (("random_walk", None), ("mean_shortest_path", None)):
-            p = ogahc(g, linkage, psi=psi)
-            t1 = best_of(lambda g=g, linkage=linkage, psi=psi: ogahc(g, linkage, psi=psi), repeats)
-            t2 = best_of(
-                lambda g=g, linkage=linkage, psi=psi, p=p: ogahc(g, linkage, psi=psi, previous=p), repeats
-            )
-            print(f"{n:>6} {linkage:>19} {p.n_clusters:>8} {t1:>12.3f} {t2:>15.3f}", flush=True)
+        agent = {"core_constraints": True, "prune_by": "centres"}  # OGAHCConfig's multi-valley settings
+        for name, linkage, kw in (("random_walk", "random_walk", {}), ("mean_shortest_path", "mean_shortest_path", {}),
+                                  ("random_walk agent", "random_walk", agent)):
+            p = ogahc(g, linkage, **kw)
+            t1 = best_of(lambda g=g, linkage=linkage, kw=kw: ogahc(g, linkage, **kw), repeats)
+            t2 = best_of(lambda g=g, linkage=linkage, kw=kw, p=p: ogahc(g, linkage, previous=p, **kw), repeats)
+            print(f"{n:>6} {name:>19} {p.n_clusters:>8} {t1:>12.3f} {t2:>15.3f}", flush=True)
 
 
 if __name__ == "__main__":

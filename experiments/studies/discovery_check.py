@@ -14,8 +14,10 @@ Writes DIR/discovery.npz (the last step; DIR/discovery_<step>.npz for each `--at
 nodes/k (n, 4) the graph's nodes in the environment's raw units (x, y, vx, vy), labels/k (n,) cluster identity,
 established/k the established identities, skills/k (m, 2) (source, target) identities, visited/k the valleys
 entered; and DIR/discovery.json with the per-seed summaries and the shares over seeds. Development runs are
-cached under --runs (the agent's own cache, keyed by config and seeds). `--set KEY=VALUE` overrides a
-DevelopmentConfig field (dotted) for both sources (IFIGE and OGAHC settings apply to random exploration too).
+cached under --runs (the agent's own cache, keyed by config and seeds); `--replay RUN` re-clusters the graphs such a
+run kept (`--keep-graphs`) under this config's OGAHC settings (a rule compared on the same graphs). `--set KEY=VALUE`
+overrides a DevelopmentConfig field (dotted) for both sources (IFIGE and OGAHC settings apply to random exploration
+too).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 from tqdm import tqdm
 
 from imrl_jax import files
@@ -36,6 +39,7 @@ from imrl_jax.envs.multivalley import MultiValley
 from imrl_jax.envs.random_walk import random_walk
 from imrl_jax.envs.scaling import unscale
 from imrl_jax.graph.ifige import IFIGE
+from imrl_jax.graph.transition_graph import TransitionGraph
 from imrl_jax.runtime.cores import processes_for
 from imrl_jax.runtime.development import run_or_load
 
@@ -105,6 +109,37 @@ def development_records(cfg: DevelopmentConfig, seeds: list[int], steps: list[in
     return out
 
 
+def replay_records(cfg: DevelopmentConfig, folder: str, steps: list[int]) -> dict[int, list[dict]]:
+    """The incremental OGAHC with `cfg`'s settings on the graphs a development run kept (`--keep-graphs`): the
+    clusters and skills another rule would give on the same graphs, with the agent's behaviour held fixed."""
+    env = MultiValley(cfg.n_valleys)
+    arrays = files.read_npz(Path(folder) / files.METRICS_FILE)
+    graphs: dict[int, dict[int, dict]] = {}
+    for key in arrays:
+        if key.startswith("graph/"):
+            _, step, i, name = key.split("/")
+            graphs.setdefault(int(i), {}).setdefault(int(step), {})[name] = arrays[key]
+    missing = [t for t in steps if any(t not in seq for seq in graphs.values())] or ([] if graphs else steps)
+    if missing:
+        raise SystemExit(f"{folder}: no kept graphs at steps {missing} (run it with --keep-graphs)")
+    out: dict[int, list[dict]] = {t: [] for t in steps}
+    for i in tqdm(sorted(graphs), desc="replay", unit="seed"):
+        part = None
+        for t in sorted(graphs[i]):
+            rec = graphs[i][t]
+            n = rec["nodes"].shape[0]
+            c = sp.csr_matrix((rec["edge_counts"].astype(np.float64), (rec["edges"][0], rec["edges"][1])),
+                              shape=(n, n))
+            tg = TransitionGraph(nodes=rec["nodes"].astype(np.float64), counts=c, action_counts=(c,))
+            if n < 2:
+                continue
+            part, sk = discover(tg, part, cfg)
+            if t in out:
+                out[t].append(_record(env, tg.nodes, part.labels, part.established, sk,
+                                      np.unique(node_valleys(env, tg.nodes))))
+    return out
+
+
 def _record(env, nodes_scaled, labels, established, skills, visited) -> dict:
     return {
         "nodes": np.asarray(unscale(np.asarray(nodes_scaled, np.float64), env.bounds), np.float64),
@@ -147,6 +182,9 @@ def main(argv=None):
     ap.add_argument("--processes", type=int, default=None, help="processes for the agent (default: one per core)")
     ap.add_argument("--keep-graphs", action="store_true",
                     help="the agent's run keeps the graph of every discovery call (for replaying the clustering)")
+    ap.add_argument("--replay", default=None, metavar="RUN",
+                    help="re-cluster the graphs a development run folder kept (--keep-graphs) with this config's "
+                         "OGAHC settings instead of running anything")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a DevelopmentConfig value (dotted, repeatable)")
     args = ap.parse_args(argv)
@@ -170,11 +208,15 @@ def main(argv=None):
         raise SystemExit(str(e)) from None
     out.mkdir(parents=True, exist_ok=True)
 
-    if args.source == "random":
+    if args.replay:
+        records = replay_records(cfg, args.replay, steps)
+        seeds = [int(x) for x in files.read_json(Path(args.replay) / files.CONFIG_FILE)["seeds"]]
+    elif args.source == "random":
         records = random_records(cfg, seeds, steps)
     else:
         records = development_records(cfg, seeds, steps, args.runs, args.processes, args.keep_graphs)
-    report = {"source": args.source, "motivation": args.motivation if args.source == "agent" else None,
+    source = f"replay {args.replay}" if args.replay else args.source
+    report = {"source": source, "motivation": args.motivation if args.source == "agent" else None,
               "n_valleys": args.n_valleys, "min_purity": args.min_purity, "overrides": args.set, "steps": {}}
     for t in steps:
         name = "discovery" if t == args.steps else f"discovery_{t}"
