@@ -61,14 +61,18 @@ TINY = OctopusDevelopmentConfig(
 )
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("octopus_dev")
-    return run_octopus_development(TINY, [0, 1], out=out, progress=False), out
+def test_a_tiny_development_and_task_lanes_on_its_snapshot(tmp_path):
+    """One tiny developmental period (two chunks, two seeds), then its snapshot's task lanes: one test, so that the
+    development runs once whichever test process runs it."""
+    out = tmp_path / "octopus_dev"
+    res = run_octopus_development(TINY, [0, 1], out=out, progress=False)
+    _check_skill_table(res, out)
+    _check_task_lanes_batch_equals_single_lanes(out)
+    _check_greedy_rollout_from_rest(out)
 
 
-def test_tiny_development_builds_a_skill_table(tiny_run):
-    res, out = tiny_run
+def _check_skill_table(res, out):
+    """The tiny development builds a skill table."""
     assert [p["seed"] for p in res["per_seed"]] == [0, 1]
     assert max(p["n_skills"] for p in res["per_seed"]) >= 1
     snap = files.load_snapshot(out / "snapshot_600.npz")
@@ -107,9 +111,8 @@ def _lanes(out, n_episodes=3, max_steps=15, chunk=40):
     return agent, parts
 
 
-def test_task_lanes_batch_equals_single_lanes(tiny_run):
+def _check_task_lanes_batch_equals_single_lanes(out):
     """Two different lanes in one batch against each lane alone (a batch of two copies: the same program)."""
-    _, out = tiny_run
     agent, parts = _lanes(out)
     spec = [(parts[0], "A", 5), (parts[1], "C", 6)]
     lanes, tables = agent.init_lanes([p for p, _, _ in spec], [t for _, t, _ in spec], [s for _, _, s in spec])
@@ -131,8 +134,7 @@ def test_task_lanes_batch_equals_single_lanes(tiny_run):
     np.testing.assert_allclose(r[~miss], 100 - 0.01 * (n[~miss] - 1), rtol=1e-4)
 
 
-def test_greedy_rollout_from_rest(tiny_run):
-    _, out = tiny_run
+def _check_greedy_rollout_from_rest(out):
     agent, parts = _lanes(out)
     lanes, tables = agent.init_lanes([parts[0]], ["A"], [0])
     one = jax.tree.map(lambda x: x[0], lanes)
