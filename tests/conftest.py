@@ -22,3 +22,32 @@ def pytest_sessionfinish(session, exitstatus):
     # The process that made the folder (the xdist controller, or a run without workers) removes it at the end.
     if _OWN_CACHE:
         shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+
+
+# The longest modules first (the longest tests: multi-process, Ray, whole runs), dealt in turn to the fronts of the
+# contiguous parts in which pytest-xdist's worksteal scheduler first splits the collection among its processes
+# (the part of process i: what is left divided by the processes left), so that no process starts a long test when
+# the others are nearly done; a process that runs out of tests takes from the end of another's part.
+LONG_FIRST = ("test_executor.py", "test_octopus_agent.py", "test_sharding.py", "test_kill_resume.py",
+              "test_development.py", "test_ifige.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    workers = getattr(config, "workerinput", {}).get("workercount", 1)
+    if workers < 2 or not items:
+        return
+    long = {name: [] for name in LONG_FIRST}
+    rest = []
+    for item in items:
+        long.get(item.path.name, rest).append(item)
+    parts: list[list] = [[] for _ in range(workers)]
+    for k, name in enumerate(LONG_FIRST):
+        parts[k % workers].extend(long[name])
+    left, rest_iter = len(items), iter(rest)
+    for i, part in enumerate(parts):
+        size = left // (workers - i)
+        left -= size
+        while len(part) < size:
+            part.append(next(rest_iter))
+    parts[-1].extend(rest_iter)
+    items[:] = [x for part in parts for x in part]
