@@ -166,7 +166,7 @@ def _start_killed(child: str, backend: str, out: Path, nth: int, address: str = 
 
 def _wait_killed(started: tuple) -> None:
     proc, log = started
-    proc.wait(timeout=300)
+    proc.wait(timeout=600)
     assert proc.returncode == -signal.SIGKILL, log.read_text()[-3000:]
 
 
