@@ -219,3 +219,38 @@ def test_eviction_candidates_are_uniform_over_the_slots():
     expected = c.size / cap
     chi2 = float(((counts - expected) ** 2 / expected).sum())
     assert chi2 < 30.0  # 6 degrees of freedom: P(chi2 > 30) < 1e-4
+
+
+def test_observe_seeds_equals_vmapped_observe_and_brute_force():
+    # 3 memories of 2 options, capacity 600 (blocks of 256: the last one clamped), filled to 0, a count inside the
+    # second block, and past capacity (evictions); 60 steps with random options.
+    n, cap, dim = 3, 600, 5
+    rng = np.random.default_rng(3)
+    mem = jax.vmap(lambda _: novelty.init(2, cap, dim))(jnp.arange(n))
+    fill = jax.jit(jax.vmap(lambda m, o, s, k: novelty.insert(m, o, s, k)))
+    for i in range(cap + 40):
+        s = jnp.asarray(rng.random((n, dim)), jnp.float32)
+        active = np.array([False, i < 300, True])
+        m2 = fill(mem, jnp.zeros(n, jnp.int32), s, jax.random.split(jax.random.key(i), n))
+        mem = jax.tree.map(lambda a, b, on=active: jnp.where(on.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), m2, mem)
+    assert [int(c) for c in mem.count[:, 0]] == [0, 300, cap]
+    batched = jax.jit(lambda m, o, s, k: novelty.observe_seeds(m, o, s, k, b=0.3, k=10))
+    vmapped = jax.jit(jax.vmap(lambda m, o, s, k: novelty.observe(m, o, s, k, b=0.3, k=10)))
+    for t in range(60):
+        opt = jnp.asarray(rng.integers(0, 2, n) * (t % 3 != 0), jnp.int32)
+        s = jnp.asarray(rng.random((n, dim)), jnp.float32)
+        keys = jax.random.split(jax.random.key(1000 + t), n)
+        r1, m1 = batched(mem, opt, s, keys)
+        r2, m2 = vmapped(mem, opt, s, keys)
+        for j in range(n):
+            o = int(opt[j])
+            stored = np.asarray(mem.states[j, o]).T[: int(mem.count[j, o])]
+            assert float(r1[j]) == pytest.approx(brute_reward(stored, np.asarray(s[j]), 0.3, 10), rel=1e-4, abs=1e-6)
+        np.testing.assert_allclose(np.asarray(r1), np.asarray(r2), rtol=1e-6, atol=1e-7)
+        for a, b in zip(jax.tree.leaves(m1), jax.tree.leaves(m2), strict=True):
+            if np.issubdtype(np.asarray(a).dtype, np.floating):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+            else:
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        mem = m1
+    assert int(mem.count[2, 0]) == cap

@@ -22,6 +22,7 @@ Raw units for the graph, the clusters and novelty, scaled states for the policie
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -51,6 +52,8 @@ from imrl_jax.motivation import novelty
 log = logging.getLogger(__name__)
 
 RUN_KIND = "octopus_development"
+SUB_STEPS = 1_000  # at most this many device steps per jitted call: IFIGE takes in one call's transitions while
+# the next call runs, so only the last call before a discovery waits for its IFIGE
 DOMAIN = "octopus"  # the snapshot's "domain" entry (the multi-valley's task phase refuses these snapshots)
 
 
@@ -84,6 +87,7 @@ class StepLog:
     outcome: jax.Array  # () int32 RUNNING / SUCCESS / FAILURE (an interruption is RUNNING)
     ended: jax.Array  # () bool
     intrinsic: jax.Array  # () float32
+    stored: jax.Array  # () int32 states in the executing option's novelty memory before s' (the distances' work)
 
 
 def skill_end(table: SkillTable, option, cluster_next, steps_done, u_beta, skills_cfg):
@@ -123,6 +127,8 @@ class OctopusDevelopment:
         self.dim = self.env.obs_dim
         self.n_weights = linear.n_policy_params(self.dim, self.env.action_dim)
         self._chunk = jax.jit(self._scan_chunk)
+        self.sub_steps = sub_chunk_steps(config.chunk_steps)
+        self._sub = jax.jit(functools.partial(self._scan_chunk, length=self.sub_steps))
         self._reset = jax.jit(jax.vmap(self._reset_option_slots))
 
     # ------------------------------------------------------------------ init
@@ -148,6 +154,16 @@ class OctopusDevelopment:
 
     # ------------------------------------------------------------------ one step
     def agent_step(self, st: OctopusAgentState, table: SkillTable) -> tuple[OctopusAgentState, StepLog]:
+        """One step of one seed (steps 1-5 of the module docstring)."""
+        c = self.config
+        st, lg, k_mem, u_choice = self._act(st, table)
+        r_i, memory = novelty.observe(st.memory, st.option, st.obs, k_mem, c.novelty.b, c.novelty.k,
+                                      c.novelty.n_candidates, c.novelty.exact)
+        return self._learn(st.replace(memory=memory), lg, r_i, u_choice, table)
+
+    def _act(self, st: OctopusAgentState, table: SkillTable):
+        """Steps 1-4: (state after the arm step, its log without the reward, novelty key, choice variates). The
+        state's smdp, top_w and memory are still those before step 5."""
         c = self.config
         sk, top = c.skills, c.top
         k_next, k_u, k_mem = jax.random.split(st.key, 3)
@@ -174,7 +190,6 @@ class OctopusDevelopment:
         # 3. the arm steps
         obs, env_state, _, _, _, _ = self.env.step(k_next, st.env_state, action, self.params)
         obs = obs.astype(jnp.float32)
-        s_next = scale(obs, self.bounds)
         cluster_next = options.nearest_cluster(table, obs)
         outcome, r_o, ended, _ = skill_end(table, option, cluster_next, n_steps, u_beta, sk)
 
@@ -184,37 +199,48 @@ class OctopusDevelopment:
         es_all = jax.vmap(lambda e, a: es_online.record(e, ret, a, sk.n_evals))(
             st.es, (slots == option) & is_skill & ended)
 
-        # 5. novelty under the executing option; the top level learns when the option ends
-        r_i, memory = novelty.observe(st.memory, option, obs, k_mem, c.novelty.b, c.novelty.k,
-                                      c.novelty.n_candidates, c.novelty.exact)
-        smdp = qlearning.smdp_accumulate(smdp, r_i, top.gamma)
-        _, avail_next = choose(table, st.top_w, s_next, cluster_next, u_choice, top.epsilon)
-        y = qlearning.smdp_target(smdp, linear.q_values(st.top_w, s_next), False, avail_next)
-        top_w = jnp.where(ended, linear.q_update_normalized(st.top_w, s_start, option, y, top.lr), st.top_w)
-
         out = st.replace(
             env_state=env_state, obs=obs, cluster=cluster_next, option=option, need_choice=ended, s_start=s_start,
-            smdp=smdp, option_return=ret, option_steps=n_steps, explore_action=explore_action, top_w=top_w,
-            es=es_all, memory=memory, key=k_next, steps=st.steps + 1,
+            smdp=smdp, option_return=ret, option_steps=n_steps, explore_action=explore_action, es=es_all,
+            key=k_next, steps=st.steps + 1,
         )
-        return out, StepLog(obs=st.obs, obs_next=obs, chose=new, option=option, outcome=outcome, ended=ended,
-                            intrinsic=r_i)
+        lg = StepLog(obs=st.obs, obs_next=obs, chose=new, option=option, outcome=outcome, ended=ended,
+                     intrinsic=jnp.zeros((), jnp.float32), stored=st.memory.count[option])
+        return out, lg, k_mem, u_choice
+
+    def _learn(self, st: OctopusAgentState, lg: StepLog, r_i, u_choice, table: SkillTable):
+        """Step 5 after `_act` and the novelty r_i of s' (the memory already holds s'): (state, log)."""
+        top = self.config.top
+        smdp = qlearning.smdp_accumulate(st.smdp, r_i, top.gamma)
+        s_next = scale(st.obs, self.bounds)
+        _, avail_next = choose(table, st.top_w, s_next, st.cluster, u_choice, top.epsilon)
+        y = qlearning.smdp_target(smdp, linear.q_values(st.top_w, s_next), False, avail_next)
+        top_w = jnp.where(lg.ended, linear.q_update_normalized(st.top_w, st.s_start, st.option, y, top.lr),
+                          st.top_w)
+        return st.replace(smdp=smdp, top_w=top_w), lg.replace(intrinsic=r_i)
 
     def batch_step(self, st: OctopusAgentState, tables: SkillTable):
-        """One step of every seed (leading axis), then the ES generations that became due (`es_online.advance`)."""
-        st, lg = jax.vmap(self.agent_step)(st, tables)
-        params, n_evals = self.config.skills.es_params, self.config.skills.n_evals
+        """One step of every seed (leading axis), then the ES generations that became due (`es_online.advance`).
+        The same as `jax.vmap(agent_step)` then the ES, with novelty's distances computed seed by seed
+        (`novelty.observe_seeds`)."""
+        c = self.config
+        st, lg, k_mem, u_choice = jax.vmap(self._act)(st, tables)
+        r_i, memory = novelty.observe_seeds(st.memory, st.option, st.obs, k_mem, c.novelty.b, c.novelty.k,
+                                            c.novelty.n_candidates, c.novelty.exact)
+        st, lg = jax.vmap(self._learn)(st.replace(memory=memory), lg, r_i, u_choice, tables)
+        params, n_evals = c.skills.es_params, c.skills.n_evals
         adv = jax.vmap(jax.vmap(lambda e: es_online.advance_where(e, params, n_evals)))
         es_all = jax.lax.cond(jnp.any(jax.vmap(jax.vmap(es_online.due))(st.es)), adv, lambda e: e, st.es)
         return st.replace(es=es_all), lg
 
-    def _scan_chunk(self, st: OctopusAgentState, tables: SkillTable):
+    def _scan_chunk(self, st: OctopusAgentState, tables: SkillTable, length: int | None = None):
         st, lg = jax.lax.scan(lambda carry, _: self.batch_step(carry, tables), st, None,
-                              length=self.config.chunk_steps)
+                              length=length or self.config.chunk_steps)
         return st, (jnp.swapaxes(lg.obs, 0, 1), jnp.swapaxes(lg.obs_next, 0, 1)), self._reduce(lg)
 
     def _reduce(self, lg: StepLog) -> dict[str, jax.Array]:
-        """Per-seed, per-slot counts of the chunk: (S, O) each, and the summed intrinsic reward (S,)."""
+        """Per-seed, per-slot counts of the chunk: (S, O) each; the summed intrinsic reward and stored-state counts
+    (S,)."""
         onehot = jax.nn.one_hot(lg.option, self.config.capacity_options, dtype=jnp.int32)  # (T, S, O)
 
         def count(flag):
@@ -227,10 +253,17 @@ class OctopusDevelopment:
             "choices": count(lg.chose),
             "steps": count(jnp.ones_like(lg.chose)),
             "intrinsic": jnp.sum(lg.intrinsic, axis=0),
+            "stored": jnp.sum(lg.stored, axis=0),
         }
 
     def run_chunk(self, st: OctopusAgentState, tables: SkillTable):
+        """`chunk_steps` steps of every seed: (state, (s, s') each (S, T, 98), per-chunk counts `_reduce`)."""
         return self._chunk(st, tables)
+
+    def run_sub_chunk(self, st: OctopusAgentState, tables: SkillTable):
+        """`sub_steps` steps (a divisor of chunk_steps), as `run_chunk`: the same scan body, so running a chunk as
+        chunk_steps / sub_steps of these gives the same states."""
+        return self._sub(st, tables)
 
     # ------------------------------------------------------------------ installing skills
     def _reset_option_slots(self, st: OctopusAgentState, fresh: jax.Array) -> OctopusAgentState:
@@ -257,12 +290,79 @@ class OctopusDevelopment:
         return int(options.nearest_cluster(table, obs.astype(jnp.float32)))
 
 
+def sub_chunk_steps(chunk_steps: int, most: int = SUB_STEPS) -> int:
+    """The largest divisor of chunk_steps that is at most `most` (the host loop's steps per device call)."""
+    return max(d for d in range(1, min(chunk_steps, most) + 1) if chunk_steps % d == 0)
+
+
 def discover(graph, previous: Partition | None, config: OctopusDevelopmentConfig):
     """OGAHC on one seed's graph (mean shortest path, ψ), constrained by its previous partition:
     (partition, skills)."""
     part = ogahc(graph, "mean_shortest_path", psi=config.psi, previous=previous, zeta=config.ifige.zeta,
                  min_cluster_size=config.min_cluster_size)
     return part, list(part.skills)
+
+
+class _IFIGEPipe:
+    """The seeds' IFIGE updates in worker threads, one batch of transitions at a time: `submit` (S, T, 98) s and s'
+    after `wait` for the previous batch. timings["ifige_s"] sums the updates' own times (over seeds and threads),
+    timings["ifige_wait_s"] the time the host loop waited for them."""
+
+    def __init__(self, graphs: list[IFIGE], workers: int, timings: dict[str, float]):
+        self.graphs, self.timings = graphs, timings
+        self.pool = ThreadPoolExecutor(max_workers=workers)
+        self.pending: list = []
+        self.counts: list[tuple[list, int]] = []  # (list, index): node counts to record when the batch is done
+
+    def submit(self, s: np.ndarray, s2: np.ndarray) -> None:
+        def update(g, a, b):
+            t = time.perf_counter()
+            g.update(a, None, b)
+            return time.perf_counter() - t
+
+        self.pending = [self.pool.submit(update, g, a, b) for g, a, b in zip(self.graphs, s, s2, strict=True)]
+
+    def count_nodes_into(self, target: list, index: int) -> None:
+        """target[index] = the node counts once the submitted batch is done."""
+        self.counts.append((target, index))
+        if not self.pending:
+            self.wait()
+
+    def wait(self) -> None:
+        t = time.perf_counter()
+        self.timings["ifige_s"] += sum(f.result() for f in self.pending)
+        self.pending = []
+        self.timings["ifige_wait_s"] += time.perf_counter() - t
+        for target, index in self.counts:
+            target[index] = [g.n_nodes for g in self.graphs]
+        self.counts = []
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _discover_all(agent: OctopusDevelopment, graphs, tables: SkillTable, partitions, slots, skill_lists, seeds):
+    """Discovery on every seed's graph, updating partitions, slots and skill_lists in place: (new stacked tables,
+    fresh (S, O) bool: the slots that received a new skill)."""
+    c = agent.config
+    new_tables, fresh = [], np.zeros((len(graphs), c.capacity_options), bool)
+    for i, g in enumerate(graphs):
+        graph = g.transition_graph()
+        if graph.n_nodes < 2:
+            new_tables.append(jax.tree.map(lambda x, i=i: x[i], tables))
+            continue
+        partitions[i], skill_lists[i] = discover(graph, partitions[i], c)
+        if len(skill_lists[i]) > c.capacity_options - 1:
+            log.warning("[octopus development] seed %d: %d skills, %d slots; keeping the first",
+                        seeds[i], len(skill_lists[i]), c.capacity_options - 1)
+            skill_lists[i] = skill_lists[i][: c.capacity_options - 1]
+        labels = option_labels(partitions[i], graph.nodes, c.absorb_fragments)
+        table, new_slots = options.build(graph.nodes, labels, skill_lists[i], slots[i], c.capacity_nodes,
+                                         c.capacity_options)
+        fresh[i, options.fresh_slots(slots[i], new_slots)] = True
+        slots[i] = new_slots
+        new_tables.append(table)
+    return options.stack(new_tables), fresh
 
 
 def run_identity(config: OctopusDevelopmentConfig, seeds: Sequence[int]) -> files.RunIdentity:
@@ -312,56 +412,48 @@ def run_octopus_development(config: OctopusDevelopmentConfig, seeds: Sequence[in
     skill_lists: list[list[tuple[int, int]]] = [[] for _ in seeds]
     per_chunk: dict[str, list] = {"n_nodes": [], "n_clusters": [], "n_established": [], "n_skills": []}
     sums: dict[str, np.ndarray] = {}
-    timings = {"compile_s": 0.0, "chunks_s": 0.0, "ifige_s": 0.0, "ogahc_s": 0.0}
-    workers = max(1, min(n, os.cpu_count() or 1))
+    timings = {"compile_s": 0.0, "chunks_s": 0.0, "ifige_s": 0.0, "ifige_wait_s": 0.0, "ogahc_s": 0.0}
     n_chunks = c.total_steps // c.chunk_steps
-    for chunk in range(n_chunks):
-        tc = time.perf_counter()
-        carry, (s, s2), red = agent.run_chunk(carry, tables)
-        jax.block_until_ready(red)
-        timings["compile_s" if chunk == 0 else "chunks_s"] += time.perf_counter() - tc
-        for k, v in jax.device_get(red).items():
-            sums[k] = sums.get(k, 0) + np.asarray(v)
-        steps_done = (chunk + 1) * c.chunk_steps
-        ti = time.perf_counter()
-        s, s2 = np.asarray(s), np.asarray(s2)
-        with ThreadPoolExecutor(max_workers=workers) as pool:  # jitted IFIGE calls release the GIL
-            list(pool.map(lambda g, a, b: g.update(a, None, b), graphs, s, s2))
-        timings["ifige_s"] += time.perf_counter() - ti
-        if steps_done % c.discovery_period == 0:
-            to = time.perf_counter()
-            new_tables, fresh = [], np.zeros((n, c.capacity_options), bool)
-            for i, g in enumerate(graphs):
-                graph = g.transition_graph()
-                if graph.n_nodes < 2:
-                    new_tables.append(jax.tree.map(lambda x, i=i: x[i], tables))
-                    continue
-                partitions[i], skill_lists[i] = discover(graph, partitions[i], c)
-                if len(skill_lists[i]) > c.capacity_options - 1:
-                    log.warning("[octopus development] seed %d: %d skills, %d slots; keeping the first",
-                                seeds[i], len(skill_lists[i]), c.capacity_options - 1)
-                    skill_lists[i] = skill_lists[i][: c.capacity_options - 1]
-                labels = option_labels(partitions[i], graph.nodes, c.absorb_fragments)
-                table, new_slots = options.build(graph.nodes, labels, skill_lists[i], slots[i], c.capacity_nodes,
-                                                 c.capacity_options)
-                fresh[i, options.fresh_slots(slots[i], new_slots)] = True
-                slots[i] = new_slots
-                new_tables.append(table)
-            tables = options.stack(new_tables)
-            carry = agent.reset_slots(carry, fresh)
-            timings["ogahc_s"] += time.perf_counter() - to
-        per_chunk["n_nodes"].append([g.n_nodes for g in graphs])
-        per_chunk["n_clusters"].append([p.n_clusters if p is not None else 0 for p in partitions])
-        per_chunk["n_established"].append([len(p.established) if p is not None else 0 for p in partitions])
-        per_chunk["n_skills"].append([len(x) for x in skill_lists])
-        if folder is not None and steps_done in c.snapshot_steps:
-            save_snapshot(folder / f"snapshot_{steps_done}.npz", agent, carry, tables, slots, graphs, partitions,
-                          steps_done, run_key)
-        if progress:
-            log.info("[octopus development] step %6d/%d  nodes %5.1f  clusters %4.1f  skills %4.1f  (%6.1f s)",
-                     steps_done, c.total_steps, np.mean(per_chunk["n_nodes"][-1]),
-                     np.mean(per_chunk["n_clusters"][-1]), np.mean(per_chunk["n_skills"][-1]),
-                     time.perf_counter() - t0)
+    # IFIGE (per-seed host objects whose jitted updates release the GIL) runs in worker threads on one device
+    # call's transitions while the next call computes. Each graph takes the calls in order and has taken all of them
+    # before a discovery or a snapshot reads it, so graphs, tables and skills are those of a sequential loop.
+    pipe = _IFIGEPipe(graphs, max(1, min(n, os.cpu_count() or 1)), timings)
+    done_calls = 0
+    try:
+        for chunk in range(n_chunks):
+            for _ in range(c.chunk_steps // agent.sub_steps):
+                tc = time.perf_counter()
+                carry, (s, s2), red = agent.run_sub_chunk(carry, tables)
+                s, s2 = np.asarray(s), np.asarray(s2)  # waits for the device
+                timings["chunks_s" if done_calls else "compile_s"] += time.perf_counter() - tc
+                done_calls += 1
+                for k, v in jax.device_get(red).items():
+                    sums[k] = sums.get(k, 0) + np.asarray(v)
+                pipe.wait()
+                pipe.submit(s, s2)
+            steps_done = (chunk + 1) * c.chunk_steps
+            per_chunk["n_nodes"].append(None)  # filled in when the graphs have taken this chunk
+            pipe.count_nodes_into(per_chunk["n_nodes"], chunk)
+            if steps_done % c.discovery_period == 0 or steps_done in c.snapshot_steps or chunk == n_chunks - 1:
+                pipe.wait()
+            if steps_done % c.discovery_period == 0:
+                to = time.perf_counter()
+                tables, fresh = _discover_all(agent, graphs, tables, partitions, slots, skill_lists, seeds)
+                carry = agent.reset_slots(carry, fresh)
+                timings["ogahc_s"] += time.perf_counter() - to
+            per_chunk["n_clusters"].append([p.n_clusters if p is not None else 0 for p in partitions])
+            per_chunk["n_established"].append([len(p.established) if p is not None else 0 for p in partitions])
+            per_chunk["n_skills"].append([len(x) for x in skill_lists])
+            if folder is not None and steps_done in c.snapshot_steps:
+                save_snapshot(folder / f"snapshot_{steps_done}.npz", agent, carry, tables, slots, graphs,
+                              partitions, steps_done, run_key)
+            if progress:
+                log.info("[octopus development] step %6d/%d  nodes %5.1f  clusters %4.1f  skills %4.1f  (%6.1f s)",
+                         steps_done, c.total_steps, np.mean([g.n_nodes for g in graphs]),
+                         np.mean(per_chunk["n_clusters"][-1]), np.mean(per_chunk["n_skills"][-1]),
+                         time.perf_counter() - t0)
+    finally:
+        pipe.close()
     timings["total_s"] = time.perf_counter() - t0
     summary = _summary(agent, carry, tables, slots, skill_lists, per_chunk, sums, seeds, timings)
     if folder is not None:
@@ -394,7 +486,10 @@ def _summary(agent, carry, tables, slots, skill_lists, per_chunk, sums, seeds, t
             "failures": {f"{a}->{b}": int(sums["failures"][i, s]) for (a, b), s in sl.items()},
             "interruptions": {f"{a}->{b}": int(sums["interruptions"][i, s]) for (a, b), s in sl.items()},
             "explore_step_share": float(sums["steps"][i, 0] / max(1, sums["steps"][i].sum())),
+            # the mean fill of the novelty memory that each step searched (the share of the distances computed)
+            "novelty_fill": float(sums["stored"][i] / max(1, sums["steps"][i].sum()) / c.novelty.capacity),
         })
-    steps_per_s = len(seeds) * (c.total_steps - c.chunk_steps) / timings["chunks_s"] if timings["chunks_s"] else None
+    # compile_s is the first device call (compilation and its sub_steps), chunks_s all the others
+    steps_per_s = len(seeds) * (c.total_steps - agent.sub_steps) / timings["chunks_s"] if timings["chunks_s"] else None
     return {"config": c.to_dict(), "seeds": seeds, "per_seed": per_seed, "per_chunk": per_chunk,
             "timings": timings, "device_steps_per_s": steps_per_s, "run": files.run_info()}

@@ -77,10 +77,15 @@ def init(n_options: int, capacity: int = 2500, dim: int = 4) -> NoveltyMemory:
 
 def _nearest(memory: NoveltyMemory, option, s: jax.Array, k: int):
     """Squared distances (C,) to the stored states (inf where invalid) and the k nearest: (d2, (k,) d2, (k,) slot)."""
+    return _nearest_of(memory, option, ops.sq_dist(memory.states[option], s), k)
+
+
+def _nearest_of(memory: NoveltyMemory, option, dist: jax.Array, k: int):
+    """`_nearest` given the squared distances dist (C,) to every slot (valid or not)."""
     if k > memory.capacity:
         raise ValueError(f"k={k} exceeds the memory capacity {memory.capacity}")
     # top_k takes the negated distances straight from the fused distance loop (no separate negation pass).
-    neg_d2 = jnp.where(memory.valid(option), -ops.sq_dist(memory.states[option], s), -jnp.inf)
+    neg_d2 = jnp.where(memory.valid(option), -dist, -jnp.inf)
     # The barrier keeps XLA from folding later slices of the result (ids[0], ids[1] in the insert) into the top_k:
     # its CPU backend turns top_k into the fast TopK call only when the whole result is used, and otherwise into a
     # full sort of the 2 500 entries (measured ~30x slower per observe).
@@ -111,7 +116,48 @@ def observe(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, b: 
             n_candidates: int = 25, exact: bool = False) -> tuple[jax.Array, NoveltyMemory]:
     """`reward` then `insert` of the reached `state`, sharing one neighbour search: (r_i, new memory)."""
     s = jnp.asarray(state, jnp.float32)
-    d2, near_d2, ids = _nearest(memory, option, s, k)
+    return _observe_of(memory, option, s, key, ops.sq_dist(memory.states[option], s), b, k, n_candidates, exact)
+
+
+def observe_seeds(memory: NoveltyMemory, options, states: jax.Array, keys: jax.Array, b: float = 0.1, k: int = 10,
+                  n_candidates: int = 25, exact: bool = False) -> tuple[jax.Array, NoveltyMemory]:
+    """`jax.vmap(observe)` over a stack of S memories (states (S, O, d, C)), with one option (S,) int32, state
+    (S, d) and key (S,) per memory: (r_i (S,), new memories); the same results (tests/test_novelty.py).
+
+    The distances, which read the whole option memory (d · C floats, ~1 MB on the octopus) and dominate the cost,
+    are computed seed by seed, at scalar (seed, option) indices, and only over the stored slots: a loop over blocks
+    of `DIST_BLOCK` slots up to the option's count (the other slots are masked anyway). Skill memories restart empty
+    at each discovery and fill only as the skill runs, so many steps read a fraction of the memory. The rest
+    (top-k, insert) runs vmapped: a seed loop that also wrote made XLA copy the cache arrays on every iteration."""
+    options = jnp.asarray(options, jnp.int32)
+    states = jnp.asarray(states, jnp.float32)
+    dist = jnp.stack([_stored_dist(memory, i, options[i], states[i]) for i in range(states.shape[0])])
+    return jax.vmap(lambda m, o, s, key, d: _observe_of(m, o, s, key, d, b, k, n_candidates, exact))(
+        memory, options, states, keys, dist)
+
+
+DIST_BLOCK = 256  # slots per block of `_stored_dist` (98 × 256 float32: 100 kB, within a core's L2)
+
+
+def _stored_dist(memory: NoveltyMemory, seed: int, option, s: jax.Array) -> jax.Array:
+    """(C,) squared distances of s (d,) to the stored slots of memory `seed` (static), `option`, as `ops.sq_dist`
+    (the same sum in the same order); slots past the last block holding a stored state are left 0."""
+    _, _, dim, cap = memory.states.shape
+    width = min(DIST_BLOCK, cap)
+
+    def block(j, dist):
+        # the last block's start is clamped to cap - width: it recomputes a few slots, to the same values
+        lo = jnp.minimum(j * width, cap - width)
+        x = jax.lax.dynamic_slice(memory.states, (seed, option, 0, lo), (1, 1, dim, width))[0, 0]
+        return jax.lax.dynamic_update_slice(dist, ops.sq_dist(x, s), (lo,))
+
+    n_blocks = (memory.count[seed, option] + width - 1) // width
+    return jax.lax.fori_loop(0, n_blocks, block, jnp.zeros((cap,), jnp.float32))
+
+
+def _observe_of(memory, option, s, key, dist, b, k, n_candidates, exact):
+    """`observe` given the squared distances dist (C,) of s to every slot."""
+    d2, near_d2, ids = _nearest_of(memory, option, dist, k)
     r = _reward_from(near_d2, b)
     # Make the writes depend on r (r <= 0 always, so this adds 0) so that XLA orders the reads before the
     # in-place writes instead of copying the memory (see prediction_error.observe).
