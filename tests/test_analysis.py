@@ -62,3 +62,24 @@ def test_bootstrap_ci_against_a_plain_resampling():
     assert all(np.isnan(v) for v in bootstrap_ci([np.nan]))
     with pytest.raises(ValueError, match="level"):
         bootstrap_ci(x, level=1.5)
+
+
+def test_fig7_window_stats_against_flat():
+    from scipy import stats
+
+    from imrl_jax.analysis.fig7 import window_stats
+
+    rng = np.random.default_rng(0)
+    flat = rng.normal(5_000.0, 300.0, (8, 200))
+    better = rng.normal(3_000.0, 300.0, (8, 200))
+    better[0, 10] = np.nan  # an unfinished episode is left out of its seed's mean
+    w = window_stats(better, flat, 0, 100)
+    seed_means = np.nanmean(better[:, :100], axis=1)
+    assert w["mean"] == pytest.approx(seed_means.mean())
+    assert w["ci95"][0] < w["mean"] < w["ci95"][1]
+    assert w["diff"] == pytest.approx(seed_means.mean() - flat[:, :100].mean(1).mean())
+    assert w["diff_ci95"][1] < 0 and w["separated"]
+    assert w["p_welch"] == pytest.approx(stats.ttest_ind(seed_means, flat[:, :100].mean(1), equal_var=False).pvalue)
+    same = window_stats(flat[:4], flat[4:], 100, 200)  # two halves of one distribution
+    assert same["diff_ci95"][0] < 0 < same["diff_ci95"][1] and not same["separated"]
+    assert set(window_stats(flat, None, 0, 50)) == {"mean", "ci95"}

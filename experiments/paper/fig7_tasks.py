@@ -42,7 +42,7 @@ from imrl_jax.agents.development import DevelopmentConfig
 from imrl_jax.agents.flat import FlatConfig
 from imrl_jax.agents.protocol import PhaseConfig, TaskResults, load_task_results, task_identity
 from imrl_jax.agents.skill_agent import TaskConfig
-from imrl_jax.analysis.fig7 import PAPER, episode_windows, smooth, synthetic_snapshot
+from imrl_jax.analysis.fig7 import PAPER, episode_windows, smooth, synthetic_snapshot, window_stats
 from imrl_jax.analysis.results import mean_sem
 from imrl_jax.config import with_overrides
 from imrl_jax.envs.multivalley import EnvParams
@@ -340,8 +340,9 @@ def summarise(results, ref, args) -> dict:
             m, s = mean_sem(np.nanmean(x[:, a:b], axis=1))
             row.append((float(m), float(s)))
         means[k] = row
-        summary[k] = {"windows": {f"{a}-{b}": {"mean": m, "sem": s} for (a, b), (m, s) in zip(windows, row,
-                                                                                               strict=True)},
+        flat = results["flat"].steps_per_episode if "flat" in results and k != "flat" else None
+        summary[k] = {"windows": {f"{a}-{b}": {"mean": m, "sem": s, **window_stats(x, flat, a, b)}
+                                  for (a, b), (m, s) in zip(windows, row, strict=True)},
                       "solved_share": float(np.mean(r.solved)), "unfinished": int(np.isnan(x).sum())}
         print(f"  {k:24s} " + "  ".join(f"{m:6.0f}±{s:<4.0f}" for m, s in row))
     if "flat" in means:
@@ -356,6 +357,17 @@ def summarise(results, ref, args) -> dict:
             print(f"  {k:24s} " + "  ".join(f"{b:>11s}" for b in beats) + f"    paper: {claim}")
         print(f"  {'flat':24s} final {means['flat'][-1][0]:.0f} steps vs optimum estimate {ref['mean']:.0f}"
               f"    paper: {PAPER['flat']}")
+        print("\nSetting − flat, steps per episode: difference [95 % bootstrap CI over seeds], Welch p; * = the CI "
+              "excludes 0")
+        for k in means:
+            if k == "flat":
+                continue
+            cells = []
+            for a, b in windows:
+                w = summary[k]["windows"][f"{a}-{b}"]
+                cells.append(f"{w['diff']:+6.0f} [{w['diff_ci95'][0]:+.0f}, {w['diff_ci95'][1]:+.0f}] "
+                             f"p={w['p_welch']:.2g}{'*' if w['separated'] else ' '}")
+            print(f"  {k:24s} " + "  ".join(cells))
     return summary
 
 

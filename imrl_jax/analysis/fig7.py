@@ -1,5 +1,6 @@
-"""Figure 7's analysis helpers: the paper's statements, the episode windows compared with the flat agent, the
-moving average of the learning curves, and the synthetic development snapshot that benchmarks fall back on.
+"""Figure 7's analysis helpers: the paper's statements, the episode windows compared with the flat agent and the
+statistics of that comparison, the moving average of the learning curves, and the synthetic development snapshot
+that benchmarks fall back on.
 
 Used by experiments/paper/fig7_tasks.py and experiments/bench/bench_tasks.py; the task phase itself is
 docs/tasks.md.
@@ -29,6 +30,41 @@ def episode_windows(n_episodes: int) -> list[tuple[int, int]]:
     duplicates removed, first occurrence kept, in that order."""
     n = n_episodes
     return list(dict.fromkeys([(a, min(b, n)) for a, b in WINDOWS if a < n] + [(max(0, n - 500), n)]))
+
+
+def window_stats(x: np.ndarray, flat: np.ndarray | None, a: int, b: int, n_resamples: int = 10_000,
+                 seed: int = 0) -> dict:
+    """Steps per episode over episodes [a, b) of one setting, x (seeds, episodes), against flat (seeds', episodes)
+    or None: the mean over seeds of each seed's mean, its 95 % percentile-bootstrap interval, and against flat the
+    difference of means (setting − flat; < 0: fewer steps than flat) with the 95 % bootstrap interval of the
+    difference (seeds resampled within each group), whether that interval excludes 0, and Welch's t-test p-value
+    (scipy.stats.ttest_ind, unequal variances). NaN episodes (unfinished) are left out of a seed's mean."""
+    from scipy import stats
+
+    from imrl_jax.analysis.results import bootstrap_ci
+
+    def per_seed(y):
+        with np.errstate(invalid="ignore"):
+            v = np.nanmean(np.asarray(y, np.float64)[:, a:b], axis=1)
+        return v[np.isfinite(v)]
+
+    u = per_seed(x)
+    out = {"mean": float(u.mean()) if u.size else float("nan"), "ci95": list(bootstrap_ci(u, n_resamples=n_resamples,
+                                                                                           seed=seed))}
+    if flat is None:
+        return out
+    f = per_seed(flat)
+    rng = np.random.default_rng(seed)
+    if u.size >= 2 and f.size >= 2:
+        diffs = (u[rng.integers(0, u.size, (n_resamples, u.size))].mean(1)
+                 - f[rng.integers(0, f.size, (n_resamples, f.size))].mean(1))
+        lo, hi = (float(v) for v in np.percentile(diffs, [2.5, 97.5]))
+        p = float(stats.ttest_ind(u, f, equal_var=False).pvalue)
+    else:
+        lo = hi = p = float("nan")
+    out.update(diff=float(u.mean() - f.mean()) if u.size and f.size else float("nan"), diff_ci95=[lo, hi],
+               separated=bool(hi < 0 or lo > 0), p_welch=p)
+    return out
 
 
 def smooth(x: np.ndarray, width: int) -> np.ndarray:
