@@ -9,7 +9,9 @@ Consistency across invocations (paper §3.2.2): with `previous`, every current n
 of its nearest previous node (no label if that node is farther than ζ); labels from established clusters
 (≥ `min_cluster_size` nodes) are cannot-link constraints, and each new cluster inherits the identity most of its
 labelled nodes carry. `skills(partition, graph)` gives one skill prototype per ordered pair of established clusters
-joined by an edge, in the same identities, so an option keeps its identity while its clusters persist.
+joined by an edge, in the same identities, so an option keeps its identity while its clusters persist. Options
+(docs/ogahc.md): `core_constraints` takes constraints only from nodes inside a previous cluster; `prune_by` chooses
+whether the relative-neighbour skill pruning compares evidence or cluster centres.
 
 Linkage readings for "random_walk" (the normalisation is not in the paper; decisions and evidence in
 docs/ogahc.md): l(A, B) = −½ [c(A→B) + c(B→A)], with the crossing probability c(A→B) read as
