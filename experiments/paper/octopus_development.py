@@ -46,8 +46,9 @@ def main(argv=None):
     rest = sum(p["rest_skills"] >= 1 for p in res["per_seed"])
     t = res["timings"]
     print(f"seeds with >= 3 skills: {ok3} of {len(res['per_seed'])}; with a skill from the rest region: {rest}; "
-          f"device {res['device_steps_per_s']:.0f} agent-steps/s; total {t['total_s']:.0f} s (IFIGE "
-          f"{t['ifige_s']:.0f} s, OGAHC {t['ogahc_s']:.0f} s); wrote {out}")
+          f"device {res['device_steps_per_s']:.0f} agent-steps/s; total {t['total_s']:.0f} s (compile "
+          f"{t['compile_s']:.0f} s, device {t['chunks_s']:.0f} s, IFIGE {t['ifige_s']:.0f} s in worker threads beside "
+          f"the device of which {t['ifige_wait_s']:.0f} s waited for, OGAHC {t['ogahc_s']:.0f} s); wrote {out}")
     return res
 
 

@@ -18,6 +18,9 @@ generations that are due across all seeds and option slots under one `lax.cond`)
   5. novelty of s' (raw units, b 1) in the executing option's memory; the top level's SMDP Q-learning with the
      normalised step when the option ends.
 Raw units for the graph, the clusters and novelty, scaled states for the policies and Q [D, docs/octopus.md].
+
+The host loop runs the device in calls of `SUB_STEPS` steps and the seeds' IFIGE updates on one call's transitions
+in worker threads while the next call computes; graphs, skills and snapshots are those of a sequential loop.
 """
 
 from __future__ import annotations
