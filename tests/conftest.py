@@ -1,3 +1,4 @@
+import itertools
 import os
 import shutil
 import tempfile
@@ -47,7 +48,6 @@ def pytest_collection_modifyitems(config, items):
     for i, part in enumerate(parts):
         size = left // (workers - i)
         left -= size
-        while len(part) < size:
-            part.append(next(rest_iter))
+        part.extend(itertools.islice(rest_iter, max(0, size - len(part))))
     parts[-1].extend(rest_iter)
     items[:] = [x for part in parts for x in part]
