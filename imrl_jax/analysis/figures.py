@@ -58,14 +58,9 @@ def _k_ticks(ax) -> None:
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
 
 
-def plot_success(results: Mapping[str, object], path, bin_steps: int = 5_000) -> None:
-    """Fig. 5: mean ± SEM success ratio of the discovered skills over the developmental period."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+def draw_success(ax, results: Mapping[str, object], bin_steps: int = 5_000) -> None:
+    """Fig. 5 into `ax`: per entry of `results` (name -> development `Results`) the mean ± SEM over seeds of the
+    success ratio in bins of `bin_steps`."""
     for name, res in results.items():
         x, r = binned_success_ratio(res, bin_steps)
         m, e = mean_sem(r)
@@ -79,6 +74,34 @@ def plot_success(results: Mapping[str, object], path, bin_steps: int = 5_000) ->
     ax.legend()
     n = len(next(iter(results.values())).seeds)
     ax.set_title(f"Success ratio of learned skills (mean ± SEM, {n} seeds)")
+
+
+def draw_explore(axes, results: Mapping[str, object], bin_steps: int = 5_000) -> None:
+    """Fig. 6 into `axes` (one per entry of `results`): the seed-mean share of option choices that explore, and
+    its complement, the share that practises a skill."""
+    for ax, (name, res) in zip(axes, results.items(), strict=True):
+        x, share = binned_explore_share(res, bin_steps)
+        m = _nanmean0(share)
+        ax.plot(x, m, label="Exploration")
+        ax.plot(x, 1 - m, label="Skill learning")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("developmental steps")
+        _k_ticks(ax)
+        ax.set_ylabel("share of option choices")
+        ax.set_title(MOTIVATION_LABELS.get(name, name))
+        ax.grid(alpha=0.3)
+        ax.legend()
+
+
+def plot_success(results: Mapping[str, object], path, bin_steps: int = 5_000) -> None:
+    """Fig. 5: mean ± SEM success ratio of the discovered skills over the developmental period."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    draw_success(ax, results, bin_steps)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -92,18 +115,7 @@ def plot_explore(results: Mapping[str, object], path, bin_steps: int = 5_000) ->
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
-    for ax, (name, res) in zip(axes[0], results.items(), strict=True):
-        x, share = binned_explore_share(res, bin_steps)
-        m = _nanmean0(share)
-        ax.plot(x, m, label="Exploration")
-        ax.plot(x, 1 - m, label="Skill learning")
-        ax.set_ylim(0, 1)
-        ax.set_xlabel("developmental steps")
-        _k_ticks(ax)
-        ax.set_ylabel("share of option choices")
-        ax.set_title(MOTIVATION_LABELS.get(name, name))
-        ax.grid(alpha=0.3)
-        ax.legend()
+    draw_explore(axes[0], results, bin_steps)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -145,7 +157,6 @@ def plot_agent_graphs(res, path, seed_index: int = 0) -> None:
     import matplotlib.pyplot as plt
 
     from imrl_jax.analysis.plots import plot_transition_graph
-    from imrl_jax.graph.transition_graph import TransitionGraph
 
     steps = sorted(res.graphs)
     if not steps:
@@ -154,11 +165,7 @@ def plot_agent_graphs(res, path, seed_index: int = 0) -> None:
     for j, step in enumerate(steps):
         rec = res.graphs[step][seed_index]
         n = rec["nodes"].shape[0]
-        reps = rec["edge_counts"].astype(int)
-        graph = TransitionGraph.from_edges(
-            rec["nodes"].astype(np.float64), np.repeat(rec["edges"][0], reps), np.repeat(rec["edges"][1], reps),
-            np.zeros(int(reps.sum()), int), 1,
-        )
+        graph = graph_from_record(rec)
         _, pos = plot_transition_graph(graph, rec["valley"], ax=axes[0, j], label_name="valley")
         axes[0, j].set_title(f"{step} steps: {n} nodes, coloured by valley")
         plot_transition_graph(graph, rec["labels"], ax=axes[1, j], positions=pos, label_name="cluster")
@@ -166,3 +173,16 @@ def plot_agent_graphs(res, path, seed_index: int = 0) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def graph_from_record(rec: Mapping[str, np.ndarray]):
+    """The `TransitionGraph` of one kept graph record (`Results.graphs[step][seed]`: nodes (n, 4) scaled, edges
+    (2, m) node indices, edge_counts (m,) transitions per edge); one action, as the pictures ignore actions."""
+    from imrl_jax.graph.transition_graph import TransitionGraph
+
+    reps = np.asarray(rec["edge_counts"]).astype(int)
+    edges = np.asarray(rec["edges"])
+    return TransitionGraph.from_edges(
+        np.asarray(rec["nodes"], np.float64), np.repeat(edges[0], reps), np.repeat(edges[1], reps),
+        np.zeros(int(reps.sum()), int), 1,
+    )
