@@ -50,3 +50,11 @@ def test_local_workers_are_pinned_and_a_failure_or_a_dead_worker_names_its_call(
         EX.make_executor("local", cores=[])
     with pytest.raises(ValueError, match="workers must be a positive int"):
         EX.make_executor("local", workers=0)
+
+
+def test_the_ray_executor_without_ray_names_the_extra_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError, installed or not
+    with pytest.raises(ImportError, match=r"needs Ray: pip install -e \"\.\[cluster\]\""):
+        EX.make_executor("ray")
+    with pytest.raises(ValueError, match="unknown executor 'slurm'; choose one of local, ray"):
+        EX.make_executor("slurm")
