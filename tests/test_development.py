@@ -147,6 +147,42 @@ def test_bad_config_errors():
                         progress=False)
 
 
+def test_a_discovery_call_ends_the_running_option_as_rechoice_says():
+    """"always": every seed chooses anew; "changed": only where the running slot got a new skill, lost its skill or
+    had ended anyway; c(s) is read off the new table. Nothing else of the state changes."""
+    import jax
+    import jax.numpy as jnp
+
+    from imrl_jax.agents.development import DevelopmentAgent
+    from imrl_jax.learn import options
+
+    nodes = np.array([[0.2, 0.2, 0.5, 0.5], [0.8, 0.2, 0.5, 0.5]], np.float32)
+    table, _ = options.build(nodes, np.array([0, 1]), [(0, 1), (1, 0)], capacity_nodes=8, capacity_options=4)
+    tables = options.stack([table] * 4)
+    fresh = np.zeros((4, 4), bool)
+    fresh[1, 1] = True  # seed 1's running slot got a new skill
+    fresh[3, 2] = True  # another slot of seed 3
+    running = jnp.array([1, 1, 3, 2])  # seed 2's slot 3 holds no skill
+    want_changed = [False, True, True, True]
+    for rechoice, want in (("always", [True] * 4), ("changed", want_changed)):
+        agent = DevelopmentAgent(dataclasses.replace(TINY, capacity_options=4, rechoice=rechoice))
+        st = agent.init_batch([0, 1, 2, 3])
+        st = st.replace(option=running, need_choice=jnp.array([False, False, False, True]),
+                        s=jnp.asarray(np.repeat(nodes[:1] + 0.01, 4, axis=0)))
+        new = agent.reset_slots(st, fresh, tables)
+        assert np.asarray(new.need_choice).tolist() == want, rechoice
+        assert np.array_equal(np.asarray(new.option), np.asarray(running))
+        if rechoice == "changed":
+            assert np.asarray(new.cluster).tolist() == [0] * 4  # the state lies at node 0 of cluster 0
+        # fresh slots restart from the initial values; the others keep theirs
+        w_fresh = np.asarray(new.option_w)[1, 1]
+        assert np.allclose(w_fresh, TINY.options.init_value / TINY.options.n_tilings)
+        assert np.array_equal(np.asarray(new.option_w)[0], np.asarray(st.option_w)[0])
+        jax.block_until_ready(new)
+    with pytest.raises(ValueError, match="rechoice must be one of always, changed"):
+        dataclasses.replace(TINY, rechoice="never")
+
+
 def test_sweep_resume_equals_uninterrupted(tmp_path):
     spec_file = tmp_path / "sweep.toml"
     spec_file.write_text(

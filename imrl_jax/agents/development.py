@@ -122,7 +122,7 @@ class DevelopmentAgent:
         self.mechanism = motivation_base.get(config.motivation)
         self.dim = self.env.obs_dim
         self._chunk = jax.jit(jax.vmap(self._scan_chunk, in_axes=(0, 0)))
-        self._reset_slots = jax.jit(jax.vmap(self._reset_option_slots, in_axes=(0, 0)))
+        self._reset_slots = jax.jit(jax.vmap(self._reset_option_slots, in_axes=(0, 0, 0)))
 
     # ------------------------------------------------------------------ init
     def init(self, key: jax.Array) -> AgentState:
@@ -267,9 +267,9 @@ class DevelopmentAgent:
         }
 
     # ------------------------------------------------------------------ installing skills
-    def _reset_option_slots(self, st: AgentState, fresh: jax.Array) -> AgentState:
-        """Re-initialise the values and memories of option slots marked in `fresh` (O,) bool; force a new
-        option choice (the skill table changed under the running option)."""
+    def _reset_option_slots(self, st: AgentState, fresh: jax.Array, table: SkillTable) -> AgentState:
+        """Re-initialise the values and memories of option slots marked in `fresh` (O,) bool after a discovery call
+        that built `table`; end the running option as `config.rechoice` says."""
         c = self.config
         init_o = c.options.init_value / c.options.n_tilings
         init_t = c.top_init_value / c.options.n_tilings
@@ -279,13 +279,19 @@ class DevelopmentAgent:
         for slot in range(c.capacity_options):  # static loop: a handful of masked resets, only between chunks
             reset = self.mechanism.reset_option(memory, slot)
             memory = jax.tree.map(lambda a, b, f=fresh[slot]: jnp.where(f, a, b), reset, memory)
-        return st.replace(option_w=option_w, top_w=top_w, memory=memory, need_choice=jnp.ones_like(st.need_choice))
+        if c.rechoice == "always":
+            need_choice = jnp.ones_like(st.need_choice)
+            cluster = st.cluster
+        else:  # "changed": the running option goes on where its slot holds the same skill
+            need_choice = st.need_choice | fresh[st.option] | ~table.option_valid[st.option]
+            cluster = options.nearest_cluster(table, st.s)  # c(s) under the new partition, for the next choice
+        return st.replace(option_w=option_w, top_w=top_w, memory=memory, need_choice=need_choice, cluster=cluster)
 
     def run_chunk(self, st: AgentState, tables: SkillTable):
         return self._chunk(st, tables)
 
-    def reset_slots(self, st: AgentState, fresh: np.ndarray) -> AgentState:
-        return self._reset_slots(st, jnp.asarray(fresh, bool))
+    def reset_slots(self, st: AgentState, fresh: np.ndarray, tables: SkillTable) -> AgentState:
+        return self._reset_slots(st, jnp.asarray(fresh, bool), tables)
 
 
 # ----------------------------------------------------------------------------------------------- host loop
@@ -445,7 +451,7 @@ def run_development(
                 if steps_done in c.graph_steps:
                     graphs_kept.setdefault(steps_done, []).append(_graph_record(env, graph, partitions[i]))
             tables = shard(options.stack(new_tables))
-            carry = agent.reset_slots(carry, fresh)
+            carry = agent.reset_slots(carry, fresh, tables)
             installed = fresh.sum(axis=1)
             timings["ogahc_s"] += time.perf_counter() - to
 

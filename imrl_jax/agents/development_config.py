@@ -75,6 +75,9 @@ class OGAHCConfig:
         check_bool(name, "core_constraints", self.core_constraints)
 
 
+RECHOICE = ("always", "changed")  # DevelopmentConfig.rechoice
+
+
 @dataclasses.dataclass(frozen=True)
 class DevelopmentConfig:
     """The developmental period; defaults are the paper's multi-valley values (docs/learn.md)."""
@@ -90,6 +93,10 @@ class DevelopmentConfig:
     capacity_options: int = 32  # static option slots (slot 0 = exploration)
     snapshot_steps: tuple[int, ...] = (10_000, 30_000, 50_000, 100_000, 150_000)  # for the task phase
     graph_steps: tuple[int, ...] = (20_000, 30_000, 50_000)  # graphs kept for Fig. 4
+    # What a discovery call does to the running option (the paper does not say): "always" ends it and the top level
+    # chooses anew without updating it; "changed" lets it run on unless its slot got a new skill or lost its skill
+    # (then the top level chooses anew at the current state).
+    rechoice: str = "always"
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)
     novelty: NoveltyConfig = dataclasses.field(default_factory=NoveltyConfig)
@@ -105,6 +112,8 @@ class DevelopmentConfig:
         if not isinstance(self.motivation, str):
             raise ConfigTypeError(f"{name}.motivation must be a string, got {self.motivation!r}")
         motivation_base.get(self.motivation)  # raises for an unknown name
+        if self.rechoice not in RECHOICE:
+            raise ValueError(f"{name}.rechoice must be one of {', '.join(RECHOICE)}, got {self.rechoice!r}")
         check_qlearning(self.qlearning, name)  # Python numbers in range (the leaves' own check lets arrays pass)
         for f in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
             check_int(name, f, getattr(self, f), lo=1)
