@@ -134,12 +134,17 @@ def test_a_task_setting_folder_loads_as_task_results(tmp_path):
     assert fig.axes[0].get_lines()[-1].get_ydata()[0] == 300.0
 
 
-def test_a_figure_folder_with_only_a_summary_and_pictures(tmp_path):
+def test_a_figure_or_study_folder_gives_its_documents_arrays_and_pictures(tmp_path):
     files.write_json(tmp_path / "summary.json", {"novelty": {"at_1e5": 0.66}})
     (tmp_path / "fig5_success.png").write_bytes(b"\x89PNG")
     got = load_results(tmp_path)
     assert isinstance(got, FigureFolder) and got.summary["novelty"]["at_1e5"] == 0.66
-    assert [p.name for p in got.images] == ["fig5_success.png"]
+    assert [p.name for p in got.images] == ["fig5_success.png"] and got.arrays == {}
+    files.write_json(tmp_path / "study" / "discovery.json", {"seeds": [0]})
+    files.write_npz(tmp_path / "study" / "discovery.npz", {"skills": np.arange(3)})
+    got = load_results(tmp_path / "study")
+    assert got.summary is None and got.documents == {"discovery": {"seeds": [0]}}
+    np.testing.assert_array_equal(got.arrays["discovery"]["skills"], np.arange(3))
 
 
 def test_plot_graph_draws_both_colourings_and_one_arrow_per_skill(dev_folder):

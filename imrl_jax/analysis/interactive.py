@@ -30,7 +30,7 @@ from imrl_jax.analysis.plots import plot_transition_graph
 from imrl_jax.analysis.results import mean_sem
 
 SKILL_START, SKILL_END = "#f5d90a", "#d62728"  # Fig. 9: the arm yellow where a skill starts, red where it ends
-SUMMARY_FILE = "summary.json"
+SUMMARY_FILE = "summary.json"  # an octopus development's numbers
 IMAGE_SUFFIXES = (".png", ".gif")
 
 
@@ -51,12 +51,18 @@ class OctopusResults:
 
 @dataclasses.dataclass(frozen=True)
 class FigureFolder:
-    """A figure's output folder that holds no run of its own (Figures 5/6, 9, 10: the runs are cached
-    elsewhere): its summary.json, if any, and its pictures."""
+    """The output folder of a figure or study that holds no run of its own (Figures 5/6, 9, 10, the studies; their
+    runs are cached elsewhere): its JSON documents and npz files by name, its pictures."""
 
     folder: Path
-    summary: dict[str, Any] | None
+    documents: dict[str, Any]  # file stem -> contents of every *.json
+    arrays: dict[str, dict[str, np.ndarray]]  # file stem -> the arrays of every *.npz (never unpickled)
     images: list[Path]
+
+    @property
+    def summary(self) -> Any:
+        """The contents of summary.json (None without one), where the figure scripts write their numbers."""
+        return self.documents.get("summary")
 
 
 def load_results(folder: str | Path):
@@ -70,7 +76,8 @@ def load_results(folder: str | Path):
     - the main job's folder (results/main: a run in `run/`): that run's `Results`;
     - a folder of finished run folders (Figure 7's --out: one setting per folder and "flat"; the development
       cache; a sweep): {folder name: results}, unfinished ones left out with a warning;
-    - a figure folder with only summary.json and pictures (Figures 5/6, 9, 10): `FigureFolder`.
+    - a figure's or study's folder of JSON and npz files and pictures (Figures 5/6, 9, 10, the studies):
+      `FigureFolder`.
 
     A missing folder raises FileNotFoundError; a folder of none of these kinds, or a damaged or foreign file,
     `files.FileFormatError` naming the folder or file."""
@@ -94,12 +101,13 @@ def load_results(folder: str | Path):
     if runs:
         return runs
     images = sorted(p for p in folder.iterdir() if p.suffix in IMAGE_SUFFIXES)
-    if (folder / SUMMARY_FILE).exists() or images:
-        summary = files.read_json(folder / SUMMARY_FILE) if (folder / SUMMARY_FILE).exists() else None
-        return FigureFolder(folder, summary, images)
+    documents = {p.stem: files.read_json(p) for p in sorted(folder.glob("*.json"))}
+    arrays = {p.stem: files.read_npz(p) for p in sorted(folder.glob("*.npz"))}
+    if documents or images:
+        return FigureFolder(folder, documents, arrays, images)
     raise files.FileFormatError(
         f"{folder}: not a results folder of imrl-jax (no {files.IDENTITY_FILE}, {files.CONFIG_FILE} with "
-        f"{files.METRICS_FILE}, run/, finished run folders, {SUMMARY_FILE} or pictures)"
+        f"{files.METRICS_FILE}, run/, finished run folders, JSON files or pictures)"
         + (f"; unfinished runs {unfinished}" if unfinished else ""))
 
 
