@@ -156,11 +156,15 @@ def _load_octopus(folder: Path) -> OctopusResults:
     n_chunks = config.total_steps // config.chunk_steps
     for k, v in chunks.items():
         files.check_shape(folder / files.METRICS_FILE, f"chunk/{k}", v, (len(seeds), n_chunks))
-    snapshots = {int(p.stem.split("_", 1)[1]): p for p in folder.glob("snapshot_*.npz")
-                 if p.stem.split("_", 1)[1].isdigit()}
     return OctopusResults(folder, config, seeds, summary, chunks,
                           {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("sum/")},
-                          dict(sorted(snapshots.items())))
+                          _snapshots(folder))
+
+
+def _snapshots(folder: Path) -> dict[int, Path]:
+    """{step: snapshot_<step>.npz} of a development folder, by step."""
+    found = {p.stem.split("_", 1)[1]: p for p in Path(folder).glob("snapshot_*.npz")}
+    return {int(k): found[k] for k in sorted(found, key=lambda k: int(k) if k.isdigit() else -1) if k.isdigit()}
 
 
 def snapshot_path(res, step: int | None = None) -> Path:
@@ -169,8 +173,7 @@ def snapshot_path(res, step: int | None = None) -> Path:
     folder = getattr(res, "folder", None)
     if folder is None:
         raise ValueError("this run has no folder (run it with out=... or run_or_load) and so no snapshots")
-    found = {int(p.stem.split("_", 1)[1]): p for p in Path(folder).glob("snapshot_*.npz")
-             if p.stem.split("_", 1)[1].isdigit()}
+    found = _snapshots(folder)
     if not found:
         raise ValueError(f"{folder}: no snapshot_<step>.npz files")
     step = max(found) if step is None else int(step)
