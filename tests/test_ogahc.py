@@ -672,3 +672,27 @@ def test_core_constraints_free_the_previous_boundary():
         cross = sum(counts[i, j] + counts[j, i] for j in range(6) if lab[j] != lab[i])
         assert free.boundary[i] == (cross > 0 and cross >= BOUNDARY_SHARE * tot)
     assert free.boundary.any() and not free.boundary.all()
+
+
+def test_keep_cores_starts_from_the_pre_partition_so_an_established_cluster_does_not_split():
+    # first call: two cliques joined more densely, one cluster; the same nodes later joined by one edge only
+    rng = np.random.default_rng(11)
+    joined = clique_counts((25, 25))
+    for i in range(25):
+        joined[i, 25 + i] = joined[25 + i, i] = 6.0
+    nodes = np.concatenate([rng.normal(0.2, 0.02, (25, 2)), rng.normal(0.3, 0.02, (25, 2))])
+    p1 = ogahc(graph_from_counts(joined, nodes), "random_walk", min_cluster_size=20)
+    assert p1.n_clusters == 1 and p1.established.size == 1
+    g2 = two_cliques_graph(rng, nodes=nodes)
+    split = ogahc(g2, "random_walk", previous=p1, min_cluster_size=20)
+    kept = ogahc(g2, "random_walk", previous=p1, min_cluster_size=20, keep_cores=True)
+    assert split.n_clusters == 2  # the paper's cannot-link alone lets the cluster split
+    assert kept.n_clusters == 1 and int(kept.labels[0]) == int(p1.established[0])
+    # the pre-merges are in the dendrogram (linkage NaN), which still rebuilds the partition
+    assert np.isnan(kept.merge_linkage).sum() == 49
+    assert dendrogram_clusters(kept) == clusters_of(kept)
+    # nodes without a constraint label start as singletons: with no previous partition nothing changes
+    np.testing.assert_array_equal(ogahc(g2, "random_walk", keep_cores=True).labels,
+                                  ogahc(g2, "random_walk").labels)
+    with pytest.raises(TypeError, match="keep_cores must be a bool"):
+        ogahc(g2, "random_walk", keep_cores="yes")

@@ -334,6 +334,7 @@ def discover(
         graph, oc.linkage, psi=oc.psi, previous=previous, zeta=config.ifige.zeta,
         min_cluster_size=oc.min_cluster_size, min_skill_count=oc.min_skill_count, skill_ratio=oc.skill_ratio,
         prune=oc.prune, undo_splits=oc.undo_splits, prune_by=oc.prune_by, core_constraints=oc.core_constraints,
+        keep_cores=oc.keep_cores,
     )
     return partition, list(partition.skills)
 

@@ -54,6 +54,9 @@ class OGAHCConfig:
     # [D] (docs/ogahc.md) §3.2.2 constraints only from nodes inside a previous cluster: a boundary drawn on an
     # earlier, sparser graph is redrawn on the current one
     core_constraints: bool = True
+    # [D] (docs/ogahc.md) §3.2.2's pre-partition as the start of the agglomeration: the constrained nodes of one
+    # established cluster start merged, so a cluster, once established, does not split later
+    keep_cores: bool = False
 
     def __post_init__(self):
         name = "OGAHCConfig"
@@ -73,6 +76,7 @@ class OGAHCConfig:
         check_bool(name, "undo_splits", self.undo_splits)
         check_choice(name, "prune_by", self.prune_by, PRUNE_BY)
         check_bool(name, "core_constraints", self.core_constraints)
+        check_bool(name, "keep_cores", self.keep_cores)
 
 
 RECHOICE = ("always", "changed")  # DevelopmentConfig.rechoice

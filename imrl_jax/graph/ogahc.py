@@ -307,6 +307,23 @@ class _Agglomerator:
                 barg[stale] = blk.argmin(axis=1)
         return merges, merge_link, merge_size
 
+    def premerge(self, labels: np.ndarray):
+        """Merge the nodes of each label ≥ 0 into one cluster (the lowest node index keeps it), whatever their
+        linkage; the dendrogram records these merges with linkage NaN."""
+        merges, merge_link, merge_size = [], [], []
+        step = 0
+        for lab in np.unique(labels[labels >= 0]):
+            nodes = np.flatnonzero(labels == lab)
+            i = int(nodes[0])
+            for j in nodes[1:]:
+                self._merge(i, int(j))
+                merges.append((int(self.dendro[i]), int(self.dendro[j])))
+                merge_link.append(float("nan"))
+                merge_size.append(int(self.size[i]))
+                self.dendro[i] = self.n + step
+                step += 1
+        return merges, merge_link, merge_size
+
     def _merge(self, i: int, j: int) -> None:
         for m in (self.K, self.W, self.S):
             if m is not None:
@@ -369,6 +386,7 @@ def ogahc(
     prune: bool = DEFAULT_PRUNE,
     core_constraints: bool = False,
     prune_by: str = "evidence",
+    keep_cores: bool = False,
 ) -> Partition:
     """Partition `graph`'s nodes so that no cluster's inner linkage exceeds ψ (greedy bottom-up).
 
@@ -383,6 +401,9 @@ def ogahc(
     undo_splits: after the constrained agglomeration, go on merging whole clusters without the cannot-link
         constraints while their linkage is ≤ ψ: a split made on an earlier, sparser graph that the current graph
         contradicts is undone (the larger cluster keeps its identity).
+    keep_cores: the agglomeration starts from the pre-partition: the nodes that carry one established cluster's
+        constraint label start as one cluster (must-link as well as cannot-link), so an established cluster's core
+        never splits; the other nodes start as singletons.
     """
     if linkage not in LINKAGES:
         raise ValueError(f"unknown linkage {linkage!r}; choose one of {LINKAGES}")
@@ -390,7 +411,8 @@ def ogahc(
         raise ValueError(f"unknown random_walk reading {reading!r}; choose one of {READINGS}")
     if prune_by not in PRUNE_BY:
         raise ValueError(f"unknown prune_by {prune_by!r}; choose one of {PRUNE_BY}")
-    for name, flag in (("undo_splits", undo_splits), ("prune", prune), ("core_constraints", core_constraints)):
+    for name, flag in (("undo_splits", undo_splits), ("prune", prune), ("core_constraints", core_constraints),
+                       ("keep_cores", keep_cores)):
         if not isinstance(flag, bool | np.bool_):
             raise TypeError(f"{name} must be a bool, got {flag!r}")
     z = float(z)
@@ -422,7 +444,9 @@ def ogahc(
         adj = sp.csr_matrix(graph.counts) if n else sp.csr_matrix((0, 0))
         dist = shortest_path(adj, directed=False, unweighted=True) if n else np.zeros((0, 0))
     agg = _Agglomerator(counts, constraint, linkage, reading, z, weights, dist)
-    merges, merge_link, merge_size = agg.run(psi)
+    merges, merge_link, merge_size = agg.premerge(constraint) if keep_cores else ([], [], [])
+    more = agg.run(psi, step=len(merges))
+    merges, merge_link, merge_size = merges + more[0], merge_link + more[1], merge_size + more[2]
     if undo_splits and constraint.max(initial=-1) >= 0:
         agg.label[:] = -1
         more = agg.run(psi, step=len(merges))
