@@ -160,6 +160,9 @@ def test_plot_graph_draws_both_colourings_and_one_arrow_per_skill(dev_folder):
         plot_graph(res, seed=0)
     with pytest.raises(ValueError, match=r"kept: \[10000\]"):
         plot_graph(res, step=5_000, seed=3)
+    res.graphs[10_000] = res.graphs[10_000][:1]  # seed 5 had fewer than 2 nodes at that discovery
+    with pytest.raises(ValueError, match="seed 5 kept no graph at step 10000"):
+        plot_graph(res, seed=5)
 
 
 def test_plot_success_and_explore_draw_the_binned_means(dev_folder):

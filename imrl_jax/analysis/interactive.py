@@ -215,6 +215,8 @@ def plot_graph(res, step: int | None = None, seed: int = 0, skills: bool = True)
     if step not in res.graphs:
         raise ValueError(f"no graph kept at step {step}; kept: {sorted(res.graphs)}")
     i = _seed_index(res.seeds, seed)
+    if i >= len(res.graphs[step]):  # a seed whose graph had < 2 nodes at a discovery keeps no record
+        raise ValueError(f"seed {seed} kept no graph at step {step} (fewer than 2 nodes then)")
     rec = res.graphs[step][i]
     graph = figures.graph_from_record(rec)
     fig = _figure((10, 4.8))
