@@ -182,7 +182,7 @@ def test_plot_success_and_explore_draw_the_binned_means(dev_folder):
         plot_success({})
 
 
-def test_the_saving_figures_are_unchanged_in_what_they_write(dev_folder, tmp_path):
+def test_the_scripts_figure_functions_still_write_their_pngs(dev_folder, tmp_path):
     res, _ = dev_folder
     figures.plot_success({"novelty": res}, tmp_path / "s.png")
     figures.plot_explore({"novelty": res}, tmp_path / "e.png")
