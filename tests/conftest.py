@@ -29,8 +29,8 @@ def pytest_sessionfinish(session, exitstatus):
 # contiguous parts in which pytest-xdist's worksteal scheduler first splits the collection among its processes
 # (the part of process i: what is left divided by the processes left), so that no process starts a long test when
 # the others are nearly done; a process that runs out of tests takes from the end of another's part.
-LONG_FIRST = ("test_executor.py", "test_octopus_agent.py", "test_sharding.py", "test_kill_resume.py",
-              "test_development.py", "test_ifige.py")
+LONG_FIRST = ("test_notebook.py", "test_executor.py", "test_octopus_agent.py", "test_sharding.py",
+              "test_kill_resume.py", "test_development.py", "test_ifige.py")
 
 
 def pytest_collection_modifyitems(config, items):
