@@ -56,7 +56,7 @@ class OGAHCConfig:
     core_constraints: bool = True
     # [D] (docs/ogahc.md) §3.2.2's pre-partition as the start of the agglomeration: the constrained nodes of one
     # established cluster start merged, so a cluster, once established, does not split later
-    keep_cores: bool = False
+    keep_cores: bool = dataclasses.field(default=False, metadata={"added": True})
 
     def __post_init__(self):
         name = "OGAHCConfig"
@@ -100,7 +100,7 @@ class DevelopmentConfig:
     # What a discovery call does to the running option (the paper does not say): "always" ends it and the top level
     # chooses anew without updating it; "changed" lets it run on unless its slot got a new skill or lost its skill
     # (then the top level chooses anew at the current state).
-    rechoice: str = "always"
+    rechoice: str = dataclasses.field(default="always", metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)
     novelty: NoveltyConfig = dataclasses.field(default_factory=NoveltyConfig)
