@@ -128,7 +128,7 @@ CONFIG_CASES = [
      r"DevelopmentConfig\.options\.resolutions must hold 4"),
     (DevelopmentConfig, dict(qlearning={"gamma": 0.9}), TypeError,
      r"DevelopmentConfig\.qlearning must be a QLearningConfig, got dict"),
-    (DevelopmentConfig, dict(options=OptionConfig(trace_lambda=1.0), qlearning=QLearningConfig(gamma=1.0)),
+    (DevelopmentConfig, dict(options=OptionConfig(trace_lambda=1.0, gamma=None), qlearning=QLearningConfig(gamma=1.0)),
      ValueError, r"DevelopmentConfig\.options: .*never decays"),
     # PhaseConfig, TaskConfig, FlatConfig
     (PhaseConfig, dict(n_episodes=0), ValueError, r"PhaseConfig\.n_episodes must be a positive integer"),
@@ -224,12 +224,12 @@ def test_override_errors_give_the_dotted_path(config, pairs, exc, pattern):
 def test_a_qlearning_gamma_error_names_qlearning_not_options():
     # the skills' discount falls back on qlearning.gamma: its error must name that one, not options.gamma = None
     with pytest.raises(ValueError) as e:
-        with_overrides(TaskConfig(), ["qlearning.gamma=1.5"])
+        with_overrides(TaskConfig(options=OptionConfig(gamma=None)), ["qlearning.gamma=1.5"])
     assert "qlearning.gamma" in str(e.value) and "options" not in str(e.value) and "None" not in str(e.value)
     from imrl_jax.learn import options
 
     with pytest.raises(ValueError, match=r"^QLearningConfig\.gamma must be a finite number in \[0, 1\], got 1\.5$"):
-        options.discount(OptionConfig(), 1.5)
+        options.discount(OptionConfig(gamma=None), 1.5)
 
 
 def test_from_dict_nested_errors_and_type_errors_are_value_errors_too():

@@ -12,6 +12,7 @@ from imrl_jax.agents.flat import FlatAgent
 from imrl_jax.envs.multivalley import EnvParams
 from imrl_jax.envs.scaling import scale
 from imrl_jax.learn import cmac
+from imrl_jax.learn.qlearning import QLearningConfig
 from imrl_jax.runtime import lanes as L
 from imrl_jax.runtime.tasks import run_flat
 from imrl_jax.runtime.variates import chunk_variates
@@ -45,20 +46,21 @@ def test_trace_step_spreads_the_correction_over_the_recent_pairs():
     cfg = flat_config(n_episodes=2, chunk_steps=10, trace_lambda=0.9)
     agent = FlatAgent(cfg)
     st = agent.init(jax.random.PRNGKey(3))
-    assert st.trace.e.shape == (20,)  # (0.9 · 0.99)^k >= 0.1 for k < 20
+    lg = 0.9 * cfg.qlearning.gamma
+    assert st.trace.e.shape == (next(k for k in range(1, 1000) if lg**k < 0.1),)  # pairs with (λγ)^k >= 0.1
     step = jax.jit(agent.step)
     states = [st]
     for _ in range(6):
         states.append(step(states[-1]))
     last, prev = states[-1], states[-2]
-    np.testing.assert_allclose(np.asarray(last.trace.e[:6]), 0.891 ** np.arange(6), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(last.trace.e[:6]), lg ** np.arange(6), rtol=1e-5)
     assert float(last.trace.e[6]) == 0.0
     # The newest pair's value moves to its target exactly (lr 1); an older pair moves too, by less.
     task = int(prev.env_state.task)
     a0 = int(last.trace.action[0])
     q_new = float(cmac.q_values(last.w_cmac, last.w, prev.s, task)[a0])
     q_next = np.asarray(cmac.q_values(last.w_cmac, prev.w, last.s, task))
-    assert q_new == pytest.approx(-1.0 + 0.99 * q_next.max(), abs=1e-4)
+    assert q_new == pytest.approx(-1.0 + cfg.qlearning.gamma * q_next.max(), abs=1e-4)
     assert not np.array_equal(np.asarray(last.w), np.asarray(prev.w))
 
 
@@ -102,7 +104,8 @@ def test_timeout_terminal_drops_the_bootstrap_at_a_timeout(terminal):
     """Values from −100 and a 3-step episode cap: a bootstrapped target is −1 + γ·(−100) = −100, the initial value,
     so nothing changes; with timeout_terminal the step that times out reaches r = −1 (lr 1 reaches the target)."""
     cfg = flat_config(n_episodes=2, chunk_steps=10, timeout_terminal=terminal, init_value=-100.0,
-                      env=EnvParams(max_steps_in_episode=3))
+                      env=EnvParams(max_steps_in_episode=3), qlearning=QLearningConfig(gamma=0.99),
+                      timeout_reset=False)
     agent = FlatAgent(cfg)
     step = jax.jit(agent.step)
     st = step(step(agent.init(jax.random.PRNGKey(3))))

@@ -46,7 +46,9 @@ class OGAHCConfig:
     min_skill_count: float = 10.0
     skill_ratio: float = 0.0
     prune: bool = True
-    undo_splits: bool = False  # [D] splits the current graph contradicts are undone (docs/ogahc.md)
+    # [D] splits the current graph contradicts are undone (docs/ogahc.md): a valley split at an earlier call joins
+    # again once the agent's graph connects its halves
+    undo_splits: bool = True
     # [D] (docs/ogahc.md) relative neighbours judged by the distances of the cluster centres, not by the crossings
     # counted so far (those follow how often the agent practised a pair, and keep contacts of early, ragged
     # partitions); §4.1.1: one skill per pair of adjacent valleys
@@ -84,7 +86,8 @@ RECHOICE = ("always", "changed")  # DevelopmentConfig.rechoice
 
 @dataclasses.dataclass(frozen=True)
 class DevelopmentConfig:
-    """The developmental period; defaults are the paper's multi-valley values (docs/learn.md)."""
+    """The developmental period; defaults are the paper's multi-valley values (docs/learn.md) except where a
+    comment says deviation (the table in docs/tasks.md)."""
 
     total_steps: int = 150_000  # §4.1.2 / Fig. 5: 1.5·10⁵ developmental steps
     motivation: str = "novelty"  # §3.3: "novelty" or "prediction_error"

@@ -34,13 +34,16 @@ from imrl_jax.learn.qlearning import QLearningConfig
 
 @dataclasses.dataclass(frozen=True)
 class FlatConfig:
-    """The flat baseline; defaults are the paper's multi-valley values."""
+    """The flat baseline; defaults are the paper's multi-valley values except where a comment says deviation (the
+    table in docs/tasks.md)."""
 
     protocol: PhaseConfig = dataclasses.field(default_factory=PhaseConfig)  # §4.1.3: episodes, domain, protocol
     resolutions: tuple[int, ...] = (7, 7, 5, 5)  # [D] docs/tasks.md: the option policies' 7²·5² tiles (§4.1.2)
     n_tilings: int = 10  # §4.1.2: 10 tilings
     init_value: float = 0.0  # [D] docs/tasks.md: values initialised to 0
-    qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
+    # §4.1.2: ε 0.01, lr 1; [D, deviation] γ 0.999 where the paper states 0.99 (docs/tasks.md: under 0.99 flat
+    # stays near 3 700 steps per episode on a pair of tasks whose optimum is ~200; under 0.999 it reaches ~260)
+    qlearning: QLearningConfig = dataclasses.field(default_factory=lambda: QLearningConfig(gamma=0.999))
     # [D] 0 = one-step Q-learning, the paper's "Q-Learning" (§4.1.2). λ > 0: naive Q(λ) with replacing traces, as
     # MMLF's TD agents learn (imrl_jax.learn.traces; docs/tasks.md gives the evidence); pairs whose eligibility
     # (λγ)^k falls below trace_min (MMLF's default 0.1) are dropped.

@@ -42,10 +42,10 @@ class PhaseConfig:
     chunk_steps: int = 20_000  # steps per jitted call (progress and the stopping test run between calls)
     max_total_steps: int = 0  # safety cap on steps per lane; 0 = n_episodes × max_episode_steps
     task_subset: tuple[int, ...] = ()  # task indices in play; () = all 12 (§4.1.3); a subset is for tests
-    # §4.1.3 "after 10⁴ steps ... a new task was chosen at random": False = the car stays and the task is drawn
-    # among those starting in its valley [D]; True = any task, the car reset to rest in its start floor (no lane
-    # stays trapped where its skills cannot take it; docs/tasks.md)
-    timeout_reset: bool = dataclasses.field(default=False, metadata={"added": True})
+    # §4.1.3 "after 10⁴ steps ... a new task was chosen at random" [D]: True = any task, the car reset to rest in
+    # its start floor (no lane stays trapped where its skills cannot take it; docs/tasks.md); False = the car stays
+    # and the task is drawn among those starting in its valley
+    timeout_reset: bool = dataclasses.field(default=True, metadata={"added": True})
     # §4.1.3 is silent on the value target at a timeout: False = it bootstraps (a timeout is not a terminal state)
     # [D]; True = the target is the reward alone at every episode end, as the author's framework MMLF learns
     # [variant, both agents; docs/tasks.md]

@@ -60,7 +60,8 @@ from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
 
 @dataclasses.dataclass(frozen=True)
 class TaskConfig:
-    """The task phase over discovered skills; defaults are the paper's multi-valley values."""
+    """The task phase over discovered skills; defaults are the paper's multi-valley values except where a comment
+    says deviation (the table in docs/tasks.md)."""
 
     protocol: PhaseConfig = dataclasses.field(default_factory=PhaseConfig)  # §4.1.3: episodes, domain, protocol
     top_resolutions: tuple[int, ...] = (5, 5, 3, 3)  # §4.1.2: higher-level policy 5²·3² tiles
@@ -77,7 +78,9 @@ class TaskConfig:
     # the author's framework MMLF does [variant; docs/tasks.md]
     top_return: str = dataclasses.field(default="smdp", metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
-    qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)  # §4.1.2: γ 0.99, ε 0.01, lr 1
+    # §4.1.2: ε 0.01, lr 1; [D, deviation] γ 0.999 where the paper states 0.99 (docs/tasks.md: under 0.99 the
+    # values of states a few hundred steps from the goal all wash out to about −100)
+    qlearning: QLearningConfig = dataclasses.field(default_factory=lambda: QLearningConfig(gamma=0.999))
 
     def __post_init__(self):
         name = "TaskConfig"

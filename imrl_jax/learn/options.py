@@ -46,11 +46,12 @@ class OptionConfig:
     # True = intra-option Q-learning (Sutton, Precup & Singh 1999): every skill whose initiation set holds s learns
     # from each transition (s, a, s'), whoever chose a (docs/tasks.md gives the evidence).
     intra_option: bool = struct.field(pytree_node=False, default=False)
-    # [D] None = the shared discount of the Q-learning config (the paper's γ = 0.99 for every policy, §4.1.2).
-    # A float gives the skills a discount of their own: with γ = 0.99 and the −1 / −1000 pseudo-reward, never
-    # leaving the source valley is worth −100, about as much as a success from rest (~−87 at 200 steps) and more
-    # than any attempt with a 10 % risk of failure, so skills practised from rest learn to stay (docs/tasks.md).
-    gamma: float | None = struct.field(pytree_node=False, default=None)
+    # [D, deviation] The skills' own discount, 0.999 where the paper states γ = 0.99 for every policy (§4.1.2);
+    # None = the Q-learning config's shared γ (the paper's reading). With γ = 0.99 and the −1 / −1000
+    # pseudo-reward, never leaving the source valley is worth −100, about as much as a success from rest (~−87 at
+    # 200 steps) and more than any attempt with a 10 % risk of failure, so skills practised from rest learn to
+    # stay; with 0.999 the developmental agent also reaches every valley (docs/tasks.md, docs/ogahc.md).
+    gamma: float | None = struct.field(pytree_node=False, default=0.999)
     # [D] 0 = one-step Q-learning (§4.1.2, "Q-Learning"). λ > 0: a running skill learns by naive Q(λ) with
     # replacing traces (imrl_jax.learn.traces), as MMLF's TD agents do; its trace starts empty at each invocation
     # and drops pairs whose eligibility falls below trace_min (MMLF's default 0.1). Not with intra_option.
