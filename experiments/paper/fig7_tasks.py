@@ -5,12 +5,12 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
     python experiments/paper/fig7_tasks.py --quick            # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
     python experiments/paper/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
 
-The settings of the whole Figure 7 in docs/tasks.md: discount 0.999 for every learner of the task phase and the
-skills, and after a timeout a fresh task from rest in its start floor:
+The defaults read the paper with the deviations of docs/tasks.md (discount 0.999 for the skills and every learner
+of the task phase, a fresh task from rest after a timeout); the paper's stated values instead:
 
-    python experiments/paper/fig7_tasks.py --dev-set options.gamma=0.999 --task-set options.gamma=0.999 \
-        --task-set qlearning.gamma=0.999 --flat-set qlearning.gamma=0.999 \
-        --task-set protocol.timeout_reset=true --flat-set protocol.timeout_reset=true --out results/fig7_reset
+    python experiments/paper/fig7_tasks.py --dev-set options.gamma=null --task-set options.gamma=null \
+        --task-set qlearning.gamma=0.99 --flat-set qlearning.gamma=0.99 \
+        --task-set protocol.timeout_reset=false --flat-set protocol.timeout_reset=false --out results/fig7_paper
 
 Development snapshots come from imrl_jax.runtime.development.run_or_load (cached under --runs); each task-phase run
 is cached under --out/<setting>/. While a task-phase call runs, its lanes' state is kept in
