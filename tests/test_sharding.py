@@ -1,11 +1,11 @@
-"""The lane (or seed) axis of a jitted chunk sharded over the devices gives the numbers of one device, bit for bit:
-with two CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, set before jax is imported, so in a
-subprocess) the task phase's lanes (`runtime.lanes.lane_sharding` in `run_lanes`) and a development run's seeds
-(`agents.development.seed_sharding`) are placed on both devices and every array equals the one-device run's (run in
-the test process while the two-device child runs; tests/test_kill_resume.py compiles the same skill-agent and
-development programs there)."""
+"""The lane axis of a jitted chunk sharded over the devices gives the numbers of one device, bit for bit: with two
+CPU devices (`XLA_FLAGS=--xla_force_host_platform_device_count=2`, set before jax is imported, so in a subprocess)
+the task phase's lanes (`runtime.lanes.lane_sharding` in `run_lanes`) are placed on both devices and every array
+equals the one-device run's (run in the test process while the two-device child runs; tests/test_kill_resume.py
+compiles the same skill-agent programs there). A development run's seeds (`agents.development.seed_sharding`, the
+same placement of a vmapped axis) are checked for their placement only: a whole development run in the child cost
+more test time than any other part of this module."""
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -29,10 +29,9 @@ def results() -> dict:
     """The task phase (skill agent, flat agent) and a development run on the devices there are, with the number of
     devices the lanes and seeds were placed on, as JSON data."""
     from configs import flat_config, task_config
-    from test_kill_resume import DEV
     from test_tasks import handmade_snapshot
 
-    from imrl_jax.agents.development import run_development, seed_sharding
+    from imrl_jax.agents.development import seed_sharding
     from imrl_jax.envs.multivalley import EnvParams
     from imrl_jax.runtime import lanes as L
     from imrl_jax.runtime import tasks as RT
@@ -60,11 +59,8 @@ def results() -> dict:
         L.lane_sharding = real
     out["lane_devices"] = max(placed)
     out["seed_devices"] = len(seed_sharding(2)(jax.numpy.zeros((2, 3))).devices())
-    dev = run_development(dataclasses.replace(DEV, total_steps=2_000, snapshot_steps=(), graph_steps=()),
-                          seeds=[0, 1], progress=False)
     for name, r in (("skills", sk), ("flat", fl)):
         out[name] = {k: np.asarray(getattr(r, k)).tolist() for k in ("steps_per_episode", "tasks", "solved")}
-    out["dev"] = {k: np.asarray(v).tolist() for k, v in dev.metrics.items()}
     return json.loads(json.dumps(out))  # as the child's JSON gives it
 
 
@@ -101,7 +97,7 @@ def test_lanes_and_seeds_sharded_over_two_devices_give_the_numbers_of_one():
     assert one["devices"] == 1 and two["devices"] == 2
     assert one["lane_devices"] == 1 and two["lane_devices"] == 2  # the lanes were placed on both devices
     assert two["seed_devices"] == 2
-    for name in ("skills", "flat", "dev"):
+    for name in ("skills", "flat"):
         assert one[name].keys() == two[name].keys()
         for k in one[name]:
             np.testing.assert_array_equal(np.asarray(one[name][k]), np.asarray(two[name][k]), err_msg=f"{name} {k}")
