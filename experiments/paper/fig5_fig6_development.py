@@ -16,11 +16,13 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 from tqdm import tqdm
 
 from imrl_jax import files
 from imrl_jax.agents.development import DevelopmentConfig
 from imrl_jax.analysis import figures
+from imrl_jax.analysis.results import bootstrap_ci
 from imrl_jax.config import with_overrides
 from imrl_jax.runtime import executor as EX
 from imrl_jax.runtime.development import run_or_load
@@ -71,7 +73,10 @@ def main(argv=None):
         print(f"  {m:17s} initial                  {figures.PAPER_INITIAL_SUCCESS:5.2f}    {s['initial']:5.2f}"
               f"  (first 5k bin with >= 20 skill endings: {s['initial_step'] // 1000}k)")
         print(f"  {m:17s} around 1e5 steps         {figures.PAPER_SUCCESS_AT_1E5[m]:5.2f}    {s['at_1e5']:5.2f}")
-        print(f"  {m:17s} second half, pooled       –       {s['second_half']:5.2f} ± {s['second_half_sem']:.2f} (SEM)")
+        print(f"  {m:17s} around 1e5, 95 % CI           [{s['at_1e5_ci95'][0]:.2f}, {s['at_1e5_ci95'][1]:.2f}]")
+        lo, hi = s["second_half_ci95"]
+        print(f"  {m:17s} second half, pooled       –       {s['second_half']:5.2f} ± {s['second_half_sem']:.2f} "
+              f"(SEM), 95 % CI [{lo:.2f}, {hi:.2f}]")
         print(f"  {m:17s} skills at the end        {8:5d}    {' '.join(str(int(k)) for k in n_skills)}")
     print("\nFigure 6 (share of choices that explore, mean over seeds)")
     for m, res in results.items():
@@ -80,6 +85,19 @@ def main(argv=None):
         pick = [i for i in range(len(x)) if x[i] in (5_000, 20_000, 50_000, 100_000, 150_000)]
         summary[m]["explore_share"] = {int(x[i]): float(m_share[i]) for i in pick}
         print(f"  {m:17s} " + "  ".join(f"{int(x[i]) // 1000}k: {m_share[i]:.2f}" for i in pick))
+        # after the first skills (the paper: prediction error explores more): each seed's mean share from 20k on
+        per_seed = np.nanmean(share[:, x >= 20_000], axis=1)
+        summary[m]["explore_after_20k"] = {"mean": float(np.nanmean(per_seed)), "ci95": list(bootstrap_ci(per_seed)),
+                                           "per_seed": per_seed.tolist()}
+        lo, hi = summary[m]["explore_after_20k"]["ci95"]
+        print(f"  {m:17s} steps 20k-{int(x[-1]) // 1000}k: {np.nanmean(per_seed):.2f} [95 % CI {lo:.2f}, {hi:.2f}]")
+    if {"novelty", "prediction_error"} <= set(summary):
+        a = summary["prediction_error"]["explore_after_20k"]["per_seed"]
+        b = summary["novelty"]["explore_after_20k"]["per_seed"]
+        p = float(stats.ttest_ind(a, b, equal_var=False, nan_policy="omit").pvalue)
+        summary["explore_pe_minus_novelty"] = {"diff": float(np.nanmean(a) - np.nanmean(b)), "welch_p": p}
+        print(f"  prediction error − novelty, from 20k: {np.nanmean(a) - np.nanmean(b):+.2f} (Welch p = {p:.3f}; "
+              "the paper: prediction error explores more)")
     files.write_json(out / "summary.json", summary)
     print(f"\nwrote {out / 'fig5_success.png'}, {out / 'fig6_explore.png'}, {out / 'summary.json'}")
 

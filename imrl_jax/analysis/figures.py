@@ -7,7 +7,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from imrl_jax.analysis.results import mean_sem
+from imrl_jax.analysis.results import bootstrap_ci, mean_sem
 
 MOTIVATION_LABELS = {"novelty": "Novelty", "prediction_error": "Prediction error"}
 PAPER_SUCCESS_AT_1E5 = {"novelty": 0.8, "prediction_error": 0.7}  # paper §4.1.2, Fig. 5
@@ -143,9 +143,15 @@ def success_summary(res, bin_steps: int = 5_000, min_endings: int = 20) -> dict[
     with np.errstate(invalid="ignore", divide="ignore"):
         per_seed = np.where(ends_half > 0, succ / np.maximum(ends_half, 1), np.nan)
     mean, sem = mean_sem(per_seed)
+    # 95 % percentile-bootstrap intervals over seeds: each seed's mean over the bins around 10⁵, and its second half
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a seed with no ending near 10⁵ gives NaN, left out
+        seed_1e5 = np.nanmean(r[:, near], axis=1) if np.any(near) else np.full(r.shape[0], np.nan)
     return {"initial": first, "initial_step": int(x[enough[0]]) if enough.size else -1, "at_1e5": at_1e5,
+            "at_1e5_ci95": list(bootstrap_ci(seed_1e5)),
             "final": float(m[finite[-1]]) if finite.size else float("nan"),
-            "second_half": float(mean), "second_half_sem": float(sem)}
+            "second_half": float(mean), "second_half_sem": float(sem),
+            "second_half_ci95": list(bootstrap_ci(per_seed))}
 
 
 def plot_agent_graphs(res, path, seed_index: int = 0) -> None:
