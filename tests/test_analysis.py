@@ -46,6 +46,11 @@ def test_success_summary_second_half_pools_each_seed_then_averages():
              if ns[i, lo:b].sum() + nf[i, lo:b].sum() > 0]
         bins.append(np.mean(r))
     assert abs(s["at_1e5"] - np.mean(bins)) < 1e-12
+    # the intervals are over seeds: the second half's brackets the seeds' mean and lies within their range
+    lo, hi = s["second_half_ci95"]
+    assert min(per_seed) <= lo <= np.mean(per_seed) <= hi <= max(per_seed)
+    lo, hi = s["at_1e5_ci95"]
+    assert 0.0 <= lo <= hi <= 1.0
 
 
 def test_bootstrap_ci_against_a_plain_resampling():
