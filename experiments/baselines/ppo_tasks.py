@@ -30,6 +30,7 @@ from imrl_jax.agents import ppo as P
 from imrl_jax.agents.flat import FlatConfig
 from imrl_jax.agents.protocol import PhaseConfig
 from imrl_jax.analysis.fig7 import episode_windows, smooth, window_stats
+from imrl_jax.analysis.results import bootstrap_ci
 from imrl_jax.config import to_dict, with_overrides
 
 
@@ -65,6 +66,33 @@ def flat_results(args, out: Path, seeds) -> dict:
     return r
 
 
+def random_results(phase: PhaseConfig, seeds, n_envs: int, budget: int, chunk: int = 20_000) -> tuple:
+    """Uniform random actions on the same lanes and budget as PPO (the reference a learner should beat):
+    `protocol_results` of n_envs lanes per seed after budget // n_envs steps each."""
+    import jax
+    import jax.numpy as jnp
+
+    lanes = P.ProtocolLanes(phase)
+    p = lanes.default_params
+    keys = jnp.stack([jax.random.split(jax.random.PRNGKey(s), n_envs) for s in seeds])
+    _, state = jax.vmap(jax.vmap(lambda k: lanes.reset(k, p)))(keys)
+    def one(k, st):
+        k_act, k_env = jax.random.split(k)
+        return lanes.step(k_env, st, lanes.env.random_actions(k_act), p)[1]
+
+    step = jax.vmap(jax.vmap(one))
+
+    @jax.jit
+    def run(state, key):
+        def body(st, k):
+            return step(jax.random.split(k, len(seeds) * n_envs).reshape(len(seeds), n_envs, -1), st), None
+        return jax.lax.scan(body, state, jax.random.split(key, chunk))[0]
+
+    for i in range(max(1, budget // n_envs // chunk)):
+        state = run(state, jax.random.PRNGKey(10_000 + i))
+    return P.protocol_results(state, phase.n_episodes)
+
+
 def bench(c: P.PPOConfig, steps: int) -> None:
     """Environment steps per second of the PPO training loop (rollout + GAE + updates, compile excluded) for 1 and
     10 seeds vmapped, on the task protocol."""
@@ -92,6 +120,8 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="results folder (default results/baselines/ppo_e<episodes>_s<seeds>)")
     ap.add_argument("--label", default="ppo", help="the PPO setting's name in the table and the plot")
     ap.add_argument("--smooth", type=int, default=50, help="moving-average width in episodes for the plot")
+    ap.add_argument("--random", action="store_true",
+                    help="also run uniform random actions on the same lanes and budget (--out/random)")
     ap.add_argument("--bench", action="store_true", help="only measure env-steps/s of the training loop")
     ap.add_argument("--bench-steps", type=int, default=300_000, help="env steps per seed of the bench")
     args = ap.parse_args(argv)
@@ -133,9 +163,17 @@ def main(argv=None):
             "episodes_finished": np.asarray(jax_count(runner)), "entropy": m["entropy"], "reward": m["reward"]})
         files.write_json(cached, meta | {"timings": m["timings"], "run": files.run_info()})
     results = {"flat": flat, args.label: load_setting(ppo_dir, args.episodes)}
+    if args.random:
+        rnd = out / "random"
+        if load_setting(rnd, args.episodes) is None:
+            spe, tasks, solved, env_steps = random_results(phase, seeds, config.n_envs, budget)
+            rnd.mkdir(parents=True, exist_ok=True)
+            files.write_npz(rnd / files.METRICS_FILE, {"steps_per_episode": spe, "tasks": tasks, "solved": solved,
+                                                       "env_steps": env_steps})
+        results["random"] = load_setting(rnd, args.episodes)
     if args.fig7:
         for d in sorted(Path(args.fig7).iterdir()):
-            if d.is_dir() and d.name not in ("flat", "ppo"):
+            if d.is_dir() and d.name not in ("flat", "ppo", "random"):
                 r = load_setting(d, args.episodes)
                 if r is not None:
                     results[d.name] = r
@@ -165,7 +203,15 @@ def summarise(results: dict, n_episodes: int, budget: int, meta: dict) -> dict:
         x = r["steps_per_episode"]
         finished = np.isfinite(x).sum(axis=1)
         row = {f"{a}-{b}": window_stats(x, None if k == "flat" else flat, a, b) for a, b in windows}
-        out["settings"][k] = {"windows": row, "solved_share": float(np.sum(r["solved"]) / max(finished.sum(), 1)),
+        # at equal environment steps: successes per 10⁶ steps in each half of the PPO budget (episodes ending later
+        # are left out, for every setting)
+        half = []
+        for lo, hi in ((0, budget / 2), (budget / 2, budget)):
+            in_half = (r["env_steps"] > lo) & (r["env_steps"] <= hi)
+            half.append(np.sum(r["solved"] & in_half, axis=1) / (budget / 2 / 1e6))
+        out["settings"][k] = {"successes_per_1e6_steps": [float(h.mean()) for h in half],
+                              "successes_per_1e6_steps_ci95": [list(bootstrap_ci(h)) for h in half],
+                              "windows": row, "solved_share": float(np.sum(r["solved"]) / max(finished.sum(), 1)),
                               "episodes_finished_min": int(finished.min()), "episodes_finished_mean":
                                   float(finished.mean()), "env_steps_last_episode_mean":
                                   float(np.mean([np.nanmax(s, initial=0) for s in r["env_steps"]]))}
@@ -174,8 +220,9 @@ def summarise(results: dict, n_episodes: int, budget: int, meta: dict) -> dict:
             w = row[f"{a}-{b}"]
             d = "" if k == "flat" else f" {w['diff']:+.0f}{'*' if w['separated'] else ''}"
             cells.append(f"{a}-{b}: {w['mean']:.0f} [{w['ci95'][0]:.0f}, {w['ci95'][1]:.0f}]{d}")
+        sps = out["settings"][k]["successes_per_1e6_steps"]
         print(f"  {k:24s} solved {out['settings'][k]['solved_share']:.2f}, finished {finished.min()}-"
-              f"{finished.max()} | " + " | ".join(cells))
+              f"{finished.max()}, successes per 1e6 steps {sps[0]:.1f} / {sps[1]:.1f} | " + " | ".join(cells))
     return out
 
 
@@ -198,8 +245,8 @@ def plot(results: dict, args, path: Path) -> None:
     fig, (ax_e, ax_s) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     names = [k for k in results if k not in ("flat", args.label)]
     colours = {k: plt.cm.viridis(v) for k, v in zip(names, np.linspace(0, 0.9, max(1, len(names))), strict=False)}
-    colours |= {"flat": "tab:red", args.label: "tab:blue"}
-    label = {"flat": "No skills (flat)", "ppo": "PPO (PureJaxRL style)"}
+    colours |= {"flat": "tab:red", args.label: "tab:blue", "random": "tab:grey"}
+    label = {"flat": "No skills (flat)", "ppo": "PPO (PureJaxRL style)", "random": "uniform random actions"}
     top = max(np.nanmax(r["env_steps"], initial=1e5) for r in results.values())
     grid = np.logspace(4, np.log10(top), 200)
     for k, r in results.items():
