@@ -57,6 +57,8 @@ from imrl_jax.learn import cmac, options, qlearning, traces
 from imrl_jax.learn.options import OptionConfig, SkillTable
 from imrl_jax.learn.qlearning import QLearningConfig, SMDPReturn
 
+FALLBACKS = ("primitives", "nearest_skill")
+
 
 @dataclasses.dataclass(frozen=True)
 class TaskConfig:
@@ -77,6 +79,10 @@ class TaskConfig:
     # SMDP Q-learning); "sum" = Σ r + γ max Q, raw rewards summed between two decisions and discounted once, as
     # the author's framework MMLF does [variant; docs/tasks.md]
     top_return: str = dataclasses.field(default="smdp", metadata={"added": True})
+    # [D] where no skill starts (a node of an unestablished cluster): "primitives" = the 4 primitive actions as
+    # one-step choices; "nearest_skill" = skills only, as §4.1.3 says: such a node joins the cluster of the nearest
+    # node that has a skill (`skills.relabel_skill_less`), so the task policy never sees a primitive [variant]
+    fallback: str = dataclasses.field(default="primitives", metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)  # §4.1.2 option policies
     # §4.1.2: ε 0.01, lr 1; [D, deviation] γ 0.999 where the paper states 0.99 (docs/tasks.md: under 0.99 the
     # values of states a few hundred steps from the goal all wash out to about −100)
@@ -94,6 +100,7 @@ class TaskConfig:
         for f in ("learn_options", "primitives", "primitives_where_cut_off"):
             check_bool(name, f, getattr(self, f))
         check_choice(name, "top_return", self.top_return, ("smdp", "sum"))
+        check_choice(name, "fallback", self.fallback, FALLBACKS)
         try:
             options.trace_length(self.options, self.qlearning.gamma)  # λγ < 1: the trace must decay
         except ValueError as e:

@@ -96,7 +96,29 @@ def skills_from_snapshot(snap: Mapping[str, np.ndarray], index: int, config, nam
         raise ValueError(f"{name}: table nodes have shape {table['nodes'].shape}, expected (N, {env.obs_dim})")
     if not np.all(np.isfinite(table["nodes"][table["node_valid"]])):
         raise ValueError(f"{name}: table nodes contain NaN or inf")
+    if getattr(config, "fallback", "primitives") == "nearest_skill":
+        table["node_cluster"] = relabel_skill_less(table)
     return table, off, w
+
+
+def relabel_skill_less(table: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Host side: (N,) int32 node clusters in which every valid node whose cluster starts no skill takes the cluster
+    of the nearest valid node (scaled state, Euclidean; the first such node on ties) whose cluster starts one.
+    Unchanged where no cluster starts a skill. The task phase's skills-only reading (`TaskConfig.fallback`)."""
+    cluster = np.asarray(table["node_cluster"], np.int32).copy()
+    valid = np.asarray(table["node_valid"], bool)
+    ok = np.asarray(table["option_valid"], bool).copy()
+    ok[options.EXPLORATION] = False
+    src = np.asarray(table["option_src"])[ok]
+    with_skill = valid & np.isin(cluster, src[src >= 0])
+    lost = valid & ~with_skill
+    if not with_skill.any() or not lost.any():
+        return cluster
+    nodes = np.asarray(table["nodes"], np.float64)
+    anchors = np.flatnonzero(with_skill)
+    d2 = ((nodes[lost][:, None, :] - nodes[anchors][None, :, :]) ** 2).sum(-1)
+    cluster[lost] = cluster[anchors[np.argmin(d2, axis=1)]]
+    return cluster
 
 
 def skills_digest(snapshot: str | Path | Mapping, indices: Sequence[int], config) -> str:
