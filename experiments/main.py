@@ -29,6 +29,7 @@ from imrl_jax import files  # noqa: E402
 from imrl_jax.agents.development import DevelopmentConfig, chunk_rate  # noqa: E402
 from imrl_jax.analysis import figures  # noqa: E402
 from imrl_jax.envs.multivalley import MultiValley  # noqa: E402
+from imrl_jax.motivation.base import REGISTRY  # noqa: E402
 from imrl_jax.runtime import executor as EX  # noqa: E402
 from imrl_jax.runtime.development import develop  # noqa: E402
 
@@ -38,7 +39,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--steps", type=int, default=60_000)
-    ap.add_argument("--motivation", default="novelty", choices=["novelty", "prediction_error"])
+    ap.add_argument("--motivation", default="novelty", choices=list(REGISTRY))
     ap.add_argument("--out", default="results/main")
     EX.add_arguments(ap)
     args = ap.parse_args(argv)
@@ -77,8 +78,10 @@ def main(argv=None):
     t = res.timings
     print(f"\nskills per seed at the end: {res.metrics['n_skills'][:, -1].tolist()} (the paper's domain: 8)")
     print(f"graph nodes per seed: {res.metrics['n_nodes'][:, -1].tolist()}")
-    print(f"skill success ratio: first {s['initial']:.2f}, last {s['final']:.2f} (paper: ~0.25 at first, "
-          f"~{figures.PAPER_SUCCESS_AT_1E5[args.motivation]} after 1e5 steps)")
+    paper = figures.PAPER_SUCCESS_AT_1E5.get(args.motivation)
+    print(f"skill success ratio: first {s['initial']:.2f}, last {s['final']:.2f}"
+          + (f" (paper: ~0.25 at first, ~{paper} after 1e5 steps)" if paper is not None else
+             " (the paper did not run this motivation)"))
     print(f"time: {t['total_s']:.1f} s total in {processes} process(es); jitted chunks {t['chunks_s']:.1f} s "
           f"({chunk_rate(res):,.0f} agent steps/s over {args.seeds} seeds, after compile "
           f"{t['compile_s']:.1f} s), IFIGE {t['ifige_s']:.1f} s, OGAHC {t['ogahc_s']:.1f} s")

@@ -226,13 +226,31 @@ def from_dict(cls: type[T], data: dict[str, Any]) -> T:
     return cls(**kwargs)
 
 
+def _default(f: dataclasses.Field) -> Any:
+    """A dataclass field's default value (`default_factory()` for a factory); MISSING where it has none."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def added_at_default(config: Any, f: dataclasses.Field) -> bool:
+    """Whether field `f` of `config` is marked `metadata={"added": True}` and holds its default value (a nested
+    config made by its default factory included)."""
+    if not f.metadata.get("added"):
+        return False
+    default = _default(f)
+    return default is not dataclasses.MISSING and getattr(config, f.name) == default
+
+
 def identity_dict(config: Any) -> dict[str, Any]:
     """`to_dict` without the fields marked `metadata={"added": True}` that hold their default value: a field added
     after results were first written then leaves their hashes and checkpoint signatures as they were."""
     out = {}
     for f in dataclasses.fields(config):
         v = getattr(config, f.name)
-        if f.metadata.get("added") and f.default is not dataclasses.MISSING and v == f.default:
+        if added_at_default(config, f):
             continue
         out[f.name] = identity_dict(v) if dataclasses.is_dataclass(v) else list(v) if isinstance(v, tuple) else v
     return out

@@ -9,7 +9,7 @@ configs:
     total_steps = 60000
     snapshot_steps = [10000, 30000, 50000]   # each within total_steps
     [grid]
-    motivation = ["novelty", "prediction_error"]
+    motivation = ["novelty", "prediction_error"]   # any name of motivation.base.REGISTRY: "competence_progress"
     "ogahc.psi" = [-0.075, -0.05]
 
 Every config runs its seeds vmapped (with an executor, its seed groups and every other config's side by side on the

@@ -22,6 +22,7 @@ import os
 import jax
 
 from imrl_jax.agents.development import DevelopmentConfig, chunk_rate
+from imrl_jax.motivation.base import REGISTRY
 from imrl_jax.runtime import single_threaded_xla
 from imrl_jax.runtime.development import develop
 
@@ -32,7 +33,7 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, nargs="+", default=[10], help="numbers of seeds to time")
     ap.add_argument("--steps", type=int, default=30_000, help="developmental steps per run (multiple of 5 000)")
     ap.add_argument("--motivations", nargs="+", default=["novelty", "prediction_error"],
-                    choices=["novelty", "prediction_error"])
+                    choices=list(REGISTRY))
     ap.add_argument("--single-thread", action="store_true", help="one XLA intra-op thread (imrl_jax.runtime)")
     ap.add_argument("--processes", type=int, default=1, help="split the seeds over this many processes, one per core")
     args = ap.parse_args(argv)

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from imrl_jax.analysis.exploration import node_valleys, random_exploration
 from imrl_jax.graph.ifige import IFIGE
+from imrl_jax.motivation.base import REGISTRY
 
 
 def check_out(out: str) -> None:
@@ -66,7 +67,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="results/fig4")
     ap.add_argument("--source", choices=["agent", "random"], default="agent", help="whose exploration grows the graph")
-    ap.add_argument("--motivation", choices=["novelty", "prediction_error"], default="novelty")
+    ap.add_argument("--motivation", choices=list(REGISTRY), default="novelty")
     ap.add_argument("--seeds", type=int, default=10, help="seeds of the development run (agent source)")
     ap.add_argument("--dev-steps", type=int, default=150_000, help="length of the development run (agent source)")
     ap.add_argument("--runs", default="results/development", help="where development runs are cached")

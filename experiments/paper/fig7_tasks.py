@@ -4,6 +4,7 @@ periods of 10 000 … 150 000 steps under novelty and prediction error, against 
     python experiments/paper/fig7_tasks.py                    # 10 seeds, 5 000 episodes, all settings
     python experiments/paper/fig7_tasks.py --quick            # smoke run: 2 seeds, 30 episodes, 10 000 dev steps
     python experiments/paper/fig7_tasks.py --seeds 4 --episodes 1000 --dev-steps 10000 50000
+    python experiments/paper/fig7_tasks.py --motivations novelty prediction_error competence_progress   # a panel each
 
 The defaults read the paper with the deviations of docs/tasks.md (discount 0.999 for the skills and every learner
 of the task phase, a fresh task from rest after a timeout); the paper's stated values instead:
@@ -46,12 +47,13 @@ from imrl_jax.analysis.fig7 import PAPER, episode_windows, smooth, synthetic_sna
 from imrl_jax.analysis.results import mean_sem
 from imrl_jax.config import with_overrides
 from imrl_jax.envs.multivalley import EnvParams
+from imrl_jax.motivation.base import REGISTRY
 from imrl_jax.runtime import executor as EX
 from imrl_jax.runtime import lane_pool as LP
 from imrl_jax.runtime.development import run_or_load
 from imrl_jax.runtime.tasks import run_flat, run_tasks_batch
 
-MOTIVATIONS = ("novelty", "prediction_error")
+MOTIVATIONS = ("novelty", "prediction_error")  # the default: the paper's two (any of base.REGISTRY may be given)
 DEV_STEPS = (10_000, 30_000, 50_000, 100_000, 150_000)
 
 
@@ -90,7 +92,7 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=10, help="seeds per setting (default 10, as in the paper)")
     ap.add_argument("--episodes", type=int, default=5_000, help="episodes (default 5 000, as in the paper)")
     ap.add_argument("--dev-steps", type=int, nargs="+", default=list(DEV_STEPS), help="developmental lengths")
-    ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=MOTIVATIONS)
+    ap.add_argument("--motivations", nargs="+", default=list(MOTIVATIONS), choices=list(REGISTRY))
     ap.add_argument("--max-episode-steps", type=int, default=10_000, help="episode cap (paper: 10⁴)")
     ap.add_argument("--smooth", type=int, default=50, help="moving-average width in episodes for the plot")
     ap.add_argument("--batch", choices=("pool", "all"), default="pool",
@@ -331,7 +333,8 @@ def summarise(results, ref, args) -> dict:
     print(f"\nReference line: controller estimate of the optimum {ref['mean']:.0f} steps per episode "
           f"(per task {np.round(ref['per_task']).astype(int).tolist()})")
     head = "  ".join(f"{a:>4d}-{b:<5d}" for a, b in windows)
-    print(f"\nFigure 7: mean steps per episode (mean over seeds ± SEM) by episode range\n  {'setting':24s} {head}")
+    wd = max([24, *(len(k) for k in results)])  # the setting column (24 for the paper's two motivations, as before)
+    print(f"\nFigure 7: mean steps per episode (mean over seeds ± SEM) by episode range\n  {'setting':{wd}s} {head}")
     means = {}
     for k, r in results.items():
         x = r.steps_per_episode
@@ -344,7 +347,7 @@ def summarise(results, ref, args) -> dict:
         summary[k] = {"windows": {f"{a}-{b}": {"mean": m, "sem": s, **window_stats(x, flat, a, b)}
                                   for (a, b), (m, s) in zip(windows, row, strict=True)},
                       "solved_share": float(np.mean(r.solved)), "unfinished": int(np.isnan(x).sum())}
-        print(f"  {k:24s} " + "  ".join(f"{m:6.0f}±{s:<4.0f}" for m, s in row))
+        print(f"  {k:{wd}s} " + "  ".join(f"{m:6.0f}±{s:<4.0f}" for m, s in row))
     if "flat" in means:
         print("\nWhich settings beat flat (fewer steps, means over seeds) per episode range; paper's statement:")
         for k, row in means.items():
@@ -354,8 +357,8 @@ def summarise(results, ref, args) -> dict:
             d = int(k.rsplit("_", 1)[1])
             claim = PAPER[10_000] if d < 30_000 else PAPER[30_000] if d < 50_000 else PAPER[50_000]
             summary[k]["beats_flat"] = beats
-            print(f"  {k:24s} " + "  ".join(f"{b:>11s}" for b in beats) + f"    paper: {claim}")
-        print(f"  {'flat':24s} final {means['flat'][-1][0]:.0f} steps vs optimum estimate {ref['mean']:.0f}"
+            print(f"  {k:{wd}s} " + "  ".join(f"{b:>11s}" for b in beats) + f"    paper: {claim}")
+        print(f"  {'flat':{wd}s} final {means['flat'][-1][0]:.0f} steps vs optimum estimate {ref['mean']:.0f}"
               f"    paper: {PAPER['flat']}")
         print("\nSetting − flat, steps per episode: difference [95 % bootstrap CI over seeds], Welch p; * = the CI "
               "excludes 0")
@@ -367,7 +370,7 @@ def summarise(results, ref, args) -> dict:
                 w = summary[k]["windows"][f"{a}-{b}"]
                 cells.append(f"{w['diff']:+6.0f} [{w['diff_ci95'][0]:+.0f}, {w['diff_ci95'][1]:+.0f}] "
                              f"p={w['p_welch']:.2g}{'*' if w['separated'] else ' '}")
-            print(f"  {k:24s} " + "  ".join(cells))
+            print(f"  {k:{wd}s} " + "  ".join(cells))
     return summary
 
 

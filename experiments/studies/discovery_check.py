@@ -40,6 +40,7 @@ from imrl_jax.envs.random_walk import random_walk
 from imrl_jax.envs.scaling import unscale
 from imrl_jax.graph.ifige import IFIGE
 from imrl_jax.graph.transition_graph import TransitionGraph
+from imrl_jax.motivation.base import REGISTRY
 from imrl_jax.runtime.cores import processes_for
 from imrl_jax.runtime.development import run_or_load
 
@@ -172,7 +173,7 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0-19", help="seeds, e.g. 0-19 or 0,3,5 (default 0-19)")
     ap.add_argument("--steps", type=int, default=150_000, help="developmental steps (default 150 000)")
     ap.add_argument("--at", type=int, nargs="*", default=[], help="earlier steps to check as well")
-    ap.add_argument("--motivation", default="novelty", choices=("novelty", "prediction_error"))
+    ap.add_argument("--motivation", default="novelty", choices=list(REGISTRY))
     ap.add_argument("--source", default="agent", choices=("agent", "random"),
                     help="the developmental agent (default) or uniform random exploration")
     ap.add_argument("--n-valleys", type=int, default=2, help="valleys per axis (default 2: the paper's 2 x 2)")

@@ -1,6 +1,6 @@
 """The developmental period on the multi-valley (paper §3.1, §4.1.2): an intrinsically motivated agent that starts
 with only the exploration option, grows an IFIGE graph, discovers skills with OGAHC every 5 000 steps, and chooses
-between exploring and practising skills by novelty or prediction error.
+between exploring and practising skills by novelty, prediction error or competence progress.
 
 The loop (`run_development`, one process; `imrl_jax.runtime.development.develop` splits the seeds over
 processes and caches finished runs):
@@ -18,7 +18,7 @@ One agent step, for one seed (all of it inside the scan):
   2. the option acts: exploration uniformly at random, a skill ε-greedily on its own CMAC;
   3. the domain steps; the option's outcome and termination are read off the skill table's clusters;
   4. a skill learns from its pseudo-reward (one-step Q-learning, lr 1);
-  5. the motivation gives the intrinsic reward of (s, o, s') and stores the transition;
+  5. the motivation gives the intrinsic reward of (s, o, s') and stores the transition (and the option's ending);
   6. the top level accumulates the option's discounted intrinsic return and, when the option ends, makes an SMDP
      Q-learning update of Q(s_start, o).
 """
@@ -208,8 +208,11 @@ class DevelopmentAgent:
                                           c.options.trace_lambda * gamma_o, c.options.trace_min)
                 option_w = traces.update(st.option_cmac, st.option_w, trace, y_o - q_opt[action], lr_o)
 
-        # 5. Intrinsic reward of the transition under the executing option, then store it.
-        r_i, memory = self.mechanism.observe(st.memory, option, st.s, s_next, k_mem, c.motivation_config)
+        # 5. Intrinsic reward of the transition under the executing option, then store it (with whether the option
+        #    ended at this step and how: competence progress records the skills' outcomes, the others ignore it).
+        event = motivation_base.Event(ended=ended, outcome=outcome)
+        r_i, memory = self.mechanism.observe(st.memory, option, st.s, s_next, k_mem, c.motivation_config,
+                                             event=event)
 
         # 6. Top level: SMDP Q-learning when the option ends (the developmental period never terminates).
         smdp = qlearning.smdp_accumulate(smdp, r_i, q.gamma)

@@ -26,6 +26,7 @@ from imrl_jax.learn import options
 from imrl_jax.learn.options import OptionConfig
 from imrl_jax.learn.qlearning import QLearningConfig
 from imrl_jax.motivation import base as motivation_base
+from imrl_jax.motivation.competence_progress import CompetenceProgressConfig
 from imrl_jax.motivation.novelty import NoveltyConfig
 from imrl_jax.motivation.prediction_error import PredictionErrorConfig
 
@@ -90,7 +91,7 @@ class DevelopmentConfig:
     comment says deviation (the table in docs/tasks.md)."""
 
     total_steps: int = 150_000  # §4.1.2 / Fig. 5: 1.5·10⁵ developmental steps
-    motivation: str = "novelty"  # §3.3: "novelty" or "prediction_error"
+    motivation: str = "novelty"  # §3.3: "novelty", "prediction_error"; "competence_progress" (docs/progress.md)
     n_valleys: int = 2  # §4.1.1: 2 × 2 valleys
     chunk_steps: int = 5_000  # steps per jitted chunk; must divide ogahc.period
     window: int = 1_000  # steps per metric window (must divide chunk_steps)
@@ -110,11 +111,15 @@ class DevelopmentConfig:
     prediction_error: PredictionErrorConfig = dataclasses.field(default_factory=PredictionErrorConfig)
     ifige: IFIGEConfig = dataclasses.field(default_factory=IFIGEConfig)
     ogahc: OGAHCConfig = dataclasses.field(default_factory=OGAHCConfig)
+    # Added after runs were cached: at its default it is left out of the config's hash and identity.
+    competence_progress: CompetenceProgressConfig = dataclasses.field(default_factory=CompetenceProgressConfig,
+                                                                      metadata={"added": True})
 
     def __post_init__(self):
         name = "DevelopmentConfig"
         nested = {"options": OptionConfig, "qlearning": QLearningConfig, "novelty": NoveltyConfig,
-                  "prediction_error": PredictionErrorConfig, "ifige": IFIGEConfig, "ogahc": OGAHCConfig}
+                  "prediction_error": PredictionErrorConfig, "ifige": IFIGEConfig, "ogahc": OGAHCConfig,
+                  "competence_progress": CompetenceProgressConfig}
         check_nested(name, self, nested)
         if not isinstance(self.motivation, str):
             raise ConfigTypeError(f"{name}.motivation must be a string, got {self.motivation!r}")
@@ -172,7 +177,9 @@ class DevelopmentConfig:
 
     @property
     def motivation_config(self):
-        return self.novelty if self.motivation == "novelty" else self.prediction_error
+        """The config of the mechanism named by `motivation` (the nested field of that name)."""
+        return {"novelty": self.novelty, "prediction_error": self.prediction_error,
+                "competence_progress": self.competence_progress}[self.motivation]
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)

@@ -13,6 +13,7 @@ import numpy as np
 
 from imrl_jax import files
 from imrl_jax.agents.development_config import DevelopmentConfig
+from imrl_jax.config import added_at_default
 from imrl_jax.envs.multivalley import MultiValley
 
 # Metric names with a (seed, window) layout in Results.metrics.
@@ -75,8 +76,14 @@ LEGACY_CHECKPOINT_FILE = "checkpoint.pkl"  # written by earlier versions; never 
 
 
 def _signature(config: DevelopmentConfig, seeds: list[int]) -> dict[str, Any]:
-    """What a checkpoint must match to be resumed: the config and the seeds."""
-    return {"config": config.to_dict(), "seeds": list(seeds)}
+    """What a checkpoint must match to be resumed: the config and the seeds. Nested configs added later
+    (`metadata={"added": True}`, e.g. `competence_progress`) are left out at their defaults, so a checkpoint
+    written before they existed still resumes."""
+    data = config.to_dict()
+    for f in dataclasses.fields(config):
+        if dataclasses.is_dataclass(getattr(config, f.name)) and added_at_default(config, f):
+            del data[f.name]
+    return {"config": data, "seeds": list(seeds)}
 
 
 RUN_KIND = "development"

@@ -9,9 +9,11 @@ import numpy as np
 
 from imrl_jax.analysis.results import bootstrap_ci, mean_sem
 
-MOTIVATION_LABELS = {"novelty": "Novelty", "prediction_error": "Prediction error"}
+MOTIVATION_LABELS = {"novelty": "Novelty", "prediction_error": "Prediction error",
+                     "competence_progress": "Competence progress"}
+PAPER_MOTIVATIONS = ("novelty", "prediction_error")  # the paper's two (§3.3); others have no paper numbers
 PAPER_SUCCESS_AT_1E5 = {"novelty": 0.8, "prediction_error": 0.7}  # paper §4.1.2, Fig. 5
-PAPER_INITIAL_SUCCESS = 0.25  # paper §4.1.2: "approximately 0.25" at first
+PAPER_INITIAL_SUCCESS = 0.25  # paper §4.1.2: "approximately 0.25" at first (for the paper's two motivations)
 
 
 def binned_success_ratio(res, bin_steps: int = 5_000) -> tuple[np.ndarray, np.ndarray]:
@@ -137,11 +139,7 @@ def success_summary(res, bin_steps: int = 5_000, min_endings: int = 20) -> dict[
     at_1e5 = float(np.nanmean(m[near])) if np.any(near & np.isfinite(m)) else float("nan")
     # Single bins hold tens of skill endings per seed, so they swing by ±0.3 between runs; the second half of the
     # run pooled per seed (all its successes over all its endings), then mean ± SEM over seeds, is steadier.
-    half = res.metrics["n_successes"].shape[1] // 2
-    succ = res.metrics["n_successes"][:, half:].sum(axis=1)
-    ends_half = ends[:, half:].sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        per_seed = np.where(ends_half > 0, succ / np.maximum(ends_half, 1), np.nan)
+    per_seed = second_half_per_seed(res)
     mean, sem = mean_sem(per_seed)
     # 95 % percentile-bootstrap intervals over seeds: each seed's mean over the bins around 10⁵, and its second half
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
@@ -152,6 +150,35 @@ def success_summary(res, bin_steps: int = 5_000, min_endings: int = 20) -> dict[
             "final": float(m[finite[-1]]) if finite.size else float("nan"),
             "second_half": float(mean), "second_half_sem": float(sem),
             "second_half_ci95": list(bootstrap_ci(per_seed))}
+
+
+def second_half_per_seed(res) -> np.ndarray:
+    """Each seed's pooled success ratio over the second half of the run (its successes over its skill endings):
+    (S,), NaN for a seed without an ending there."""
+    ns, nf = res.metrics["n_successes"], res.metrics["n_failures"]
+    half = ns.shape[1] // 2
+    succ, ends = ns[:, half:].sum(axis=1), (ns + nf)[:, half:].sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ends > 0, succ / np.maximum(ends, 1), np.nan)
+
+
+def paper_pairs(names) -> list[tuple[str, str]]:
+    """The pairs (a, b) of motivations among `names` whose difference a − b Figures 5 and 6 test: prediction error
+    against novelty (the paper's comparison), and every other motivation against each of the paper's two."""
+    names = list(names)
+    pairs = [("prediction_error", "novelty")] if set(PAPER_MOTIVATIONS) <= set(names) else []
+    return pairs + [(a, b) for a in names if a not in PAPER_MOTIVATIONS for b in PAPER_MOTIVATIONS if b in names]
+
+
+def welch(a, b) -> dict[str, float]:
+    """Difference of the means of per-seed values a − b (NaN left out) and Welch's t-test p-value."""
+    from scipy import stats
+
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = float(stats.ttest_ind(a, b, equal_var=False, nan_policy="omit").pvalue)
+        return {"diff": float(np.nanmean(a) - np.nanmean(b)), "welch_p": p}
 
 
 def plot_agent_graphs(res, path, seed_index: int = 0) -> None:

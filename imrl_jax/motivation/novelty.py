@@ -105,18 +105,31 @@ def reward(memory: NoveltyMemory, option, state: jax.Array, b: float = 0.1, k: i
 
 
 def insert(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, n_candidates: int = 25,
-           exact: bool = False) -> NoveltyMemory:
-    """Store `state` (d,) in the memory of `option`, evicting by the rule in the module docstring when full."""
+           exact: bool = False, write=None) -> NoveltyMemory:
+    """Store `state` (d,) in the memory of `option`, evicting by the rule in the module docstring when full.
+    write: None, or a () bool: where False the memory comes back unchanged (see `observe`)."""
     s = jnp.asarray(state, jnp.float32)
     d2 = jnp.where(memory.valid(option), ops.sq_dist(memory.states[option], s), jnp.inf)
-    return _insert(memory, option, option, s, d2, key, n_candidates, exact)
+    return _insert(memory, option, _write_row(memory, option, write), s, d2, key, n_candidates, exact)
 
 
 def observe(memory: NoveltyMemory, option, state: jax.Array, key: jax.Array, b: float = 0.1, k: int = 10,
-            n_candidates: int = 25, exact: bool = False) -> tuple[jax.Array, NoveltyMemory]:
-    """`reward` then `insert` of the reached `state`, sharing one neighbour search: (r_i, new memory)."""
+            n_candidates: int = 25, exact: bool = False, write=None) -> tuple[jax.Array, NoveltyMemory]:
+    """`reward` then `insert` of the reached `state`, sharing one neighbour search: (r_i, new memory).
+
+    write: None (store), or a () bool, possibly traced: where False the reward is computed and the memory comes
+    back unchanged (for a mechanism that keeps a novelty memory for some of its options only)."""
     s = jnp.asarray(state, jnp.float32)
-    return _observe_of(memory, option, s, key, ops.sq_dist(memory.states[option], s), b, k, n_candidates, exact)
+    return _observe_of(memory, option, s, key, ops.sq_dist(memory.states[option], s), b, k, n_candidates, exact,
+                       write)
+
+
+def _write_row(memory: NoveltyMemory, option_w, write):
+    """The option row the insert writes to: `option_w`, or where `write` is False one past the last row, whose
+    scatters XLA drops (out-of-range updates are skipped), so nothing is written and nothing is copied."""
+    if write is None:
+        return option_w
+    return jnp.where(write, jnp.asarray(option_w, jnp.int32), memory.count.shape[-1])
 
 
 def observe_seeds(memory: NoveltyMemory, options, states: jax.Array, keys: jax.Array, b: float = 0.1, k: int = 10,
@@ -155,13 +168,13 @@ def _stored_dist(memory: NoveltyMemory, seed: int, option, s: jax.Array) -> jax.
     return jax.lax.fori_loop(0, n_blocks, block, jnp.zeros((cap,), jnp.float32))
 
 
-def _observe_of(memory, option, s, key, dist, b, k, n_candidates, exact):
+def _observe_of(memory, option, s, key, dist, b, k, n_candidates, exact, write=None):
     """`observe` given the squared distances dist (C,) of s to every slot."""
     d2, near_d2, ids = _nearest_of(memory, option, dist, k)
     r = _reward_from(near_d2, b)
     # Make the writes depend on r (r <= 0 always, so this adds 0) so that XLA orders the reads before the
     # in-place writes instead of copying the memory (see prediction_error.observe).
-    option_w = jnp.asarray(option, jnp.int32) + (r > 1.0).astype(jnp.int32)
+    option_w = _write_row(memory, jnp.asarray(option, jnp.int32) + (r > 1.0).astype(jnp.int32), write)
     top = (near_d2, ids) if k >= 2 else None
     return r, _insert(memory, option, option_w, s, d2, key, n_candidates, exact, top)
 
