@@ -111,6 +111,9 @@ def main(argv=None):
     ap.add_argument("--flat-set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a FlatConfig value (dotted, repeatable), e.g. --flat-set qlearning.gamma=0.999")
     ap.add_argument("--runs", default="results/development", help="where development runs are cached")
+    ap.add_argument("--skills-reference", action="append", default=[], metavar="FILE",
+                    help="reference.json of experiments/studies/skills_reference.py (repeatable): what the skill "
+                         "agent reaches on each task pair alone, drawn as a second reference line")
     EX.add_arguments(ap)
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 seeds, 30 episodes, 10 000 dev steps")
     ap.add_argument("--bench", type=int, default=0, metavar="STEPS",
@@ -249,6 +252,7 @@ def run_figure(args, out: Path, ex) -> None:
     timings["total_s"] = time.perf_counter() - t_all
 
     summary = summarise(results, ref, args)
+    summary["skills_reference"] = skills_references(args.skills_reference)
     summary["timings"] = timings
     summary["run_timings"] = {k: r.timings | {"total_steps": r.total_steps} for k, r in results.items()}
     files.write_json(out / "summary.json", summary)
@@ -374,6 +378,26 @@ def summarise(results, ref, args) -> dict:
     return summary
 
 
+def skills_references(paths, quiet: bool = False) -> dict:
+    """{label: reference} from skills_reference.py's reference.json files (label: the snapshot's folder and step);
+    a file that is not one stops the script naming it."""
+    out = {}
+    for p in paths:
+        try:
+            rep = files.read_json(Path(p))
+            est, ci, snap = rep["skills"]["estimate"], rep["skills"]["ci95"], Path(rep["snapshot"])
+        except (OSError, ValueError, KeyError, TypeError, files.FileFormatError) as e:
+            raise SystemExit(f"--skills-reference {p}: not a reference.json of skills_reference.py ({e})") from None
+        label = f"{snap.parent.name}/{snap.stem}"
+        out[label] = {"estimate": float(est), "ci95": [float(c) for c in ci], "pairs": rep.get("pairs"),
+                      "episodes": rep.get("episodes"), "last": rep.get("last"), "file": str(p)}
+        if not quiet:
+            print(f"Skills-alone reference ({label}): {est:.0f} [{ci[0]:.0f}, {ci[1]:.0f}] steps per episode, the "
+                  f"skill agent on {len(rep.get('pairs') or [])} task pairs alone, last {rep.get('last')} of "
+                  f"{rep.get('episodes')} episodes")
+    return out
+
+
 def plot(results, ref, args, path) -> None:
     import matplotlib
 
@@ -397,6 +421,9 @@ def plot(results, ref, args, path) -> None:
             ax.plot(ep, mean, color=c, label=name, lw=1.2)
             ax.fill_between(ep, np.maximum(mean - sem, 1), mean + sem, color=c, alpha=0.25, lw=0)
         ax.axhline(ref["mean"], color="k", ls="--", lw=1, label="optimum (controller estimate)")
+        for (label, r), ls in zip(skills_references(args.skills_reference, True).items(), (":", "-.", (0, (1, 3))),
+                                  strict=False):
+            ax.axhline(r["estimate"], color="0.35", ls=ls, lw=1.2, label=f"skills alone, per task pair ({label})")
         ax.set_yscale("log")
         ax.set_title(m.replace("_", " "))
         ax.set_xlabel("episode")

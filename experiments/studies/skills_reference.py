@@ -5,7 +5,8 @@ brakes; a policy that can only call skills cannot brake like that. This study es
 Figure 7 reaches when it has practice to spare: it runs the skill agent (the Figure 7 task config, skills from one
 development snapshot, skills keep learning) on each pair of opposite tasks alone, i → j and j → i, so that after a
 success the other task starts where the car stands and each task gets half of the episodes instead of a twelfth.
-The six pairs hold the 12 tasks once each, so the mean over pairs of the last block weights every task equally. The
+The six pairs hold the 12 tasks once each, so the mean over pairs of the last block weights every task equally
+(`--pairs` runs a subset: then the estimate covers those pairs only). The
 flat agent runs on the same pairs (`--flat`) as a check that the episode budget suffices (docs/tasks.md: flat reaches
 ~1.3× the optimum on one pair in 3 000 episodes).
 
@@ -86,6 +87,8 @@ def main(argv=None):
     ap.add_argument("--last", type=int, default=1_000, help="episodes at the end that the estimate averages")
     ap.add_argument("--task-set", nargs="*", default=[], help="TaskConfig overrides, KEY=VALUE (dotted)")
     ap.add_argument("--flat", action="store_true", help="also run the flat agent on the same pairs")
+    ap.add_argument("--pairs", type=int, nargs="+", default=None, metavar="K",
+                    help="only these of the six pairs (indices into the list the script prints; default all)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if not 1 <= args.last <= args.episodes:
@@ -98,6 +101,12 @@ def main(argv=None):
     digest = skills_digest(args.snapshot, args.seeds, tcfg)
     report = {"snapshot": str(args.snapshot), "seeds": args.seeds, "episodes": args.episodes, "last": args.last,
               "task_set": args.task_set, "pairs": task_pairs(tcfg.protocol.n_valleys)}
+    print("pairs (task i -> j, task j -> i):", dict(enumerate(report["pairs"])))
+    if args.pairs is not None:
+        bad = [k for k in args.pairs if not 0 <= k < len(report["pairs"])]
+        if bad:
+            ap.error(f"--pairs must index the {len(report['pairs'])} pairs, got {bad}")
+        report["pairs"] = [report["pairs"][k] for k in args.pairs]
     for kind, cfg, dig in (("skills", tcfg, digest), ("flat", fcfg, None))[: 2 if args.flat else 1]:
         per_pair = {}
         for pair in report["pairs"]:
