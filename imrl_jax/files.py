@@ -22,9 +22,7 @@ import hashlib
 import json
 import logging
 import os
-import platform
 import secrets
-import subprocess
 import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -34,6 +32,8 @@ import jax
 import numpy as np
 
 from imrl_jax.config import from_dict, identity_dict
+from imrl_jax.provenance import git_revision as git_revision  # re-exported
+from imrl_jax.provenance import run_info as run_info  # re-exported
 
 METRICS_FILE = "metrics.npz"
 CONFIG_FILE = "config.json"
@@ -369,28 +369,6 @@ def check_snapshot_of(folder: str | os.PathLike, path: str | os.PathLike) -> Non
 
 
 # ----------------------------------------------------------------------------------------------- run identity
-def git_revision() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-            cwd=Path(__file__).resolve().parent,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def run_info() -> dict[str, str]:
-    """What produced a result: library versions, git revision, machine."""
-    return {
-        "jax": jax.__version__,
-        "git": git_revision(),
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "backend": jax.default_backend(),
-    }
-
-
 def is_finished(folder: str | os.PathLike) -> bool:
     """A run folder counts as finished once its metrics file exists (it is written last, atomically)."""
     return (Path(folder) / METRICS_FILE).exists()

@@ -6,6 +6,8 @@ metrics.npz, snapshot_<step>.npz for the task phase).
         [--out results/octopus_development] [--quick]
 
 --quick: 2 seeds × 4 000 steps (discovery every 2 000) into results/octopus_development_quick.
+Interrupted, the same command continues from --out/checkpoint.npz (written at most every 5 minutes) with the numbers
+of an uninterrupted run; on a folder holding the run finished it reads and prints it.
 """
 
 from __future__ import annotations

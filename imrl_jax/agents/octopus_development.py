@@ -20,16 +20,19 @@ generations that are due across all seeds and option slots under one `lax.cond`)
 Raw units for the graph, the clusters and novelty, scaled states for the policies and Q [D, docs/octopus.md].
 
 The host loop runs the device in calls of `SUB_STEPS` steps and the seeds' IFIGE updates on one call's transitions
-in worker threads while the next call computes; graphs, skills and snapshots are those of a sequential loop.
+in worker threads while the next call computes; graphs, skills and snapshots are those of a sequential loop. With a
+results folder it writes the whole run to its checkpoint.npz at the end of a chunk, at most every 5 minutes, and a
+call that finds that file continues from it with the numbers of an uninterrupted run (docs/octopus.md).
 """
 
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -41,7 +44,7 @@ from flax import struct
 
 from imrl_jax import files
 from imrl_jax.agents.development import option_labels
-from imrl_jax.agents.development_results import skill_arrays
+from imrl_jax.agents.development_results import CHECKPOINT_FILE, skill_arrays
 from imrl_jax.agents.octopus_config import OctopusDevelopmentConfig
 from imrl_jax.envs.octopus import EnvState, OctopusArm
 from imrl_jax.envs.scaling import scale
@@ -58,6 +61,8 @@ RUN_KIND = "octopus_development"
 SUB_STEPS = 1_000  # at most this many device steps per jitted call: IFIGE takes in one call's transitions while
 # the next call runs, so only the last call before a discovery waits for its IFIGE
 DOMAIN = "octopus"  # the snapshot's "domain" entry (the multi-valley's task phase refuses these snapshots)
+SUMMARY_FILE = "summary.json"
+CHECKPOINT_LAYOUT = 1  # the layout of the host state in a checkpoint; part of its signature
 
 
 @struct.dataclass
@@ -372,6 +377,49 @@ def run_identity(config: OctopusDevelopmentConfig, seeds: Sequence[int]) -> file
     return files.RunIdentity(RUN_KIND, config, seeds)
 
 
+def checkpoint_identity(config: OctopusDevelopmentConfig, seeds: Sequence[int], sub_steps: int) -> files.RunIdentity:
+    """What a checkpoint must match to be resumed: the run's config and seeds, and what else its numbers depend on:
+    the steps per device call (the float32 sums are summed per call) and the layout of the saved state."""
+    return files.RunIdentity(RUN_KIND, config, seeds, sub_steps=int(sub_steps), layout=CHECKPOINT_LAYOUT)
+
+
+def check_checkpoint(path: Path, identity: files.RunIdentity) -> None:
+    """Refuse the checkpoint at `path` where it is another run's (FileFormatError naming what differs); reads its
+    meta entry alone. A file without a readable signature passes here for `read_checkpoint` to name its fault."""
+    raw = files.read_npz(path, keys=(files.META_KEY,)).get(files.META_KEY)
+    try:
+        saved = json.loads(np.asarray(raw, np.uint8).tobytes().decode())["meta"]["signature"]
+    except (TypeError, ValueError, KeyError):
+        return
+    diffs = identity.differences(saved) if isinstance(saved, dict) else [f"signature {saved!r}"]
+    if diffs:
+        raise files.FileFormatError(f"{path} is the checkpoint of another run ({'; '.join(diffs)}); delete it or "
+                                    "choose another --out")
+
+
+def read_checkpoint(path: Path, identity: files.RunIdentity, template) -> tuple[dict[str, Any], Any]:
+    """(host state, device tree on `template`) of this run's checkpoint at `path` (`check_checkpoint` first); a
+    damaged file or one of another kind raises FileFormatError naming the file."""
+    check_checkpoint(path, identity)
+    return files.read_checkpoint(path, None, template, classes={"Partition": Partition})
+
+
+def load_finished(folder: Path, identity: files.RunIdentity) -> dict[str, Any]:
+    """The summary of this run finished in `folder`: summary.json and metrics.npz must be those of the folder's
+    run.json and of `identity` (`files.verify_results`), else FileFormatError names the file."""
+    summary = files.read_json(folder / SUMMARY_FILE)
+    arrays = files.read_npz(folder / files.METRICS_FILE, keys=(files.RUN_KEY,))
+    if not isinstance(summary, dict) or "seeds" not in summary:
+        summary = {}  # from_dict below names what is missing
+    try:
+        found = run_identity(OctopusDevelopmentConfig.from_dict(summary["config"]), summary["seeds"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise files.FileFormatError(f"{folder / SUMMARY_FILE}: no octopus development config ({e}); "
+                                    f"{files.FIX_FOLDER}") from None
+    files.verify_results(folder, summary, arrays, identity, found)
+    return {k: v for k, v in summary.items() if k != files.RUN_KEY}
+
+
 def save_snapshot(path, agent: OctopusDevelopment, carry: OctopusAgentState, tables: SkillTable, slots, graphs,
                   partitions, step: int, run: str | None = None) -> None:
     """The agent at one step, in the project's snapshot format (`files.Snapshot`, leading seed axis): the skill
@@ -390,20 +438,35 @@ def save_snapshot(path, agent: OctopusDevelopment, carry: OctopusAgentState, tab
 
 
 def run_octopus_development(config: OctopusDevelopmentConfig, seeds: Sequence[int] = (0,),
-                            out: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+                            out: str | Path | None = None, progress: bool = True,
+                            callback: Callable[[dict[str, Any]], None] | None = None,
+                            checkpoint_every_s: float | None = 300.0) -> dict[str, Any]:
     """Run the developmental period for every seed (vmapped) and return its summary (JSON data: per chunk nodes,
     clusters, skills; per seed the final skills, the rest cluster's skills, ES generations per skill; timings).
-    out: a results folder for run.json, summary.json, metrics.npz and snapshot_<step>.npz."""
+    out: a results folder for run.json, summary.json, metrics.npz and snapshot_<step>.npz. With `out` the whole
+    state is written to out/checkpoint.npz at the end of a chunk once `checkpoint_every_s` seconds have passed
+    since the last write (0: every chunk; None: never); a call that finds it continues from it and ends with the
+    numbers of an uninterrupted run, and deletes it at the end. A folder holding this run finished: its summary is
+    read and returned, nothing runs. callback: called after every chunk with {"step": steps done}."""
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct and not empty, got {seeds}")
     c = config
     agent = OctopusDevelopment(c)
     folder = Path(out) if out is not None else None
-    run_key = None
+    run_key, ckpt = None, None
     if folder is not None:
-        files.claim(folder, run_identity(c, seeds))
+        ckpt = folder / CHECKPOINT_FILE
+        if files.claim(folder, run_identity(c, seeds)):
+            if progress:
+                log.info("[octopus development] %s holds this run finished: reading it", folder)
+            ckpt.unlink(missing_ok=True)  # left by a run stopped between its last file and removing it
+            return load_finished(folder, run_identity(c, seeds))
         run_key = files.identity_key(files.read_identity(folder))
+    ck_ident = checkpoint_identity(c, seeds, agent.sub_steps)
+    resume = ckpt is not None and ckpt.exists()
+    if resume:
+        check_checkpoint(ckpt, ck_ident)  # before any compile
     n = len(seeds)
     t0 = time.perf_counter()
     carry = agent.init_batch(seeds)
@@ -415,21 +478,36 @@ def run_octopus_development(config: OctopusDevelopmentConfig, seeds: Sequence[in
     skill_lists: list[list[tuple[int, int]]] = [[] for _ in seeds]
     per_chunk: dict[str, list] = {"n_nodes": [], "n_clusters": [], "n_established": [], "n_skills": []}
     sums: dict[str, np.ndarray] = {}
-    timings = {"compile_s": 0.0, "chunks_s": 0.0, "ifige_s": 0.0, "ifige_wait_s": 0.0, "ogahc_s": 0.0}
+    timings = {"compile_s": 0.0, "chunks_s": 0.0, "ifige_s": 0.0, "ifige_wait_s": 0.0, "ogahc_s": 0.0,
+               "checkpoint_s": 0.0}
     n_chunks = c.total_steps // c.chunk_steps
+    start, timed_calls = 0, 0  # the first chunk to run; device calls timed in chunks_s
+    if resume:
+        ck, tree = read_checkpoint(ckpt, ck_ident, {"carry": carry, "tables": tables})
+        start, timed_calls = ck["steps_done"] // c.chunk_steps, ck["timed_calls"]
+        carry, tables = (jax.tree.map(jnp.asarray, tree[k]) for k in ("carry", "tables"))
+        graphs = [IFIGE.from_arrays(d) for d in ck["graphs"]]
+        partitions, slots, skill_lists = ck["partitions"], ck["slots"], ck["skill_lists"]
+        per_chunk, sums, timings = ck["per_chunk"], ck["sums"], ck["timings"]
+        t0 -= ck["elapsed_s"]
+        if progress:
+            log.info("[octopus development] resuming %s at step %d", folder, ck["steps_done"])
+    saved = time.perf_counter()
     # IFIGE (per-seed host objects whose jitted updates release the GIL) runs in worker threads on one device
     # call's transitions while the next call computes. Each graph takes the calls in order and has taken all of them
-    # before a discovery or a snapshot reads it, so graphs, tables and skills are those of a sequential loop.
+    # before a discovery, a snapshot or a checkpoint reads it, so graphs, tables and skills are those of a
+    # sequential loop.
     pipe = _IFIGEPipe(graphs, max(1, min(n, os.cpu_count() or 1)), timings)
-    done_calls = 0
+    first = True  # this call's first device call compiles
     try:
-        for chunk in range(n_chunks):
+        for chunk in range(start, n_chunks):
             for _ in range(c.chunk_steps // agent.sub_steps):
                 tc = time.perf_counter()
                 carry, (s, s2), red = agent.run_sub_chunk(carry, tables)
                 s, s2 = np.asarray(s), np.asarray(s2)  # waits for the device
-                timings["chunks_s" if done_calls else "compile_s"] += time.perf_counter() - tc
-                done_calls += 1
+                timings["compile_s" if first else "chunks_s"] += time.perf_counter() - tc
+                timed_calls += not first
+                first = False
                 for k, v in jax.device_get(red).items():
                     sums[k] = sums.get(k, 0) + np.asarray(v)
                 pipe.wait()
@@ -437,7 +515,10 @@ def run_octopus_development(config: OctopusDevelopmentConfig, seeds: Sequence[in
             steps_done = (chunk + 1) * c.chunk_steps
             per_chunk["n_nodes"].append(None)  # filled in when the graphs have taken this chunk
             pipe.count_nodes_into(per_chunk["n_nodes"], chunk)
-            if steps_done % c.discovery_period == 0 or steps_done in c.snapshot_steps or chunk == n_chunks - 1:
+            due = (ckpt is not None and checkpoint_every_s is not None and chunk < n_chunks - 1
+                   and time.perf_counter() - saved >= checkpoint_every_s)
+            if (due or steps_done % c.discovery_period == 0 or steps_done in c.snapshot_steps
+                    or chunk == n_chunks - 1):
                 pipe.wait()
             if steps_done % c.discovery_period == 0:
                 to = time.perf_counter()
@@ -450,26 +531,39 @@ def run_octopus_development(config: OctopusDevelopmentConfig, seeds: Sequence[in
             if folder is not None and steps_done in c.snapshot_steps:
                 save_snapshot(folder / f"snapshot_{steps_done}.npz", agent, carry, tables, slots, graphs,
                               partitions, steps_done, run_key)
+            if due:
+                tw = time.perf_counter()
+                files.write_checkpoint(ckpt, ck_ident.document(), {
+                    "steps_done": steps_done, "timed_calls": timed_calls, "elapsed_s": tw - t0,
+                    "graphs": [g.checkpoint_arrays() for g in graphs], "partitions": partitions, "slots": slots,
+                    "skill_lists": skill_lists, "per_chunk": per_chunk, "sums": sums, "timings": timings,
+                }, tree={"carry": carry, "tables": tables})
+                saved = time.perf_counter()
+                timings["checkpoint_s"] += saved - tw
             if progress:
                 log.info("[octopus development] step %6d/%d  nodes %5.1f  clusters %4.1f  skills %4.1f  (%6.1f s)",
                          steps_done, c.total_steps, np.mean([g.n_nodes for g in graphs]),
                          np.mean(per_chunk["n_clusters"][-1]), np.mean(per_chunk["n_skills"][-1]),
                          time.perf_counter() - t0)
+            if callback is not None:
+                callback({"step": steps_done})
     finally:
         pipe.close()
     timings["total_s"] = time.perf_counter() - t0
-    summary = _summary(agent, carry, tables, slots, skill_lists, per_chunk, sums, seeds, timings)
+    summary = _summary(agent, carry, tables, slots, skill_lists, per_chunk, sums, seeds, timings, timed_calls)
     if folder is not None:
-        files.write_json(folder / "summary.json", summary)
+        files.write_json(folder / SUMMARY_FILE, {**summary, files.RUN_KEY: run_key})
         files.write_npz(folder / files.METRICS_FILE, {
             **{f"chunk/{k}": np.asarray(v).T for k, v in per_chunk.items()},
             **{f"sum/{k}": v for k, v in sums.items()},
             files.RUN_KEY: np.asarray(run_key),
         })
+        if ckpt.exists():
+            ckpt.unlink()
     return summary
 
 
-def _summary(agent, carry, tables, slots, skill_lists, per_chunk, sums, seeds, timings) -> dict[str, Any]:
+def _summary(agent, carry, tables, slots, skill_lists, per_chunk, sums, seeds, timings, timed_calls) -> dict[str, Any]:
     c = agent.config
     generations = np.asarray(carry.es.es.generation)  # (S, O)
     evaluations = np.asarray(carry.es.evaluations)
@@ -492,7 +586,8 @@ def _summary(agent, carry, tables, slots, skill_lists, per_chunk, sums, seeds, t
             # the mean fill of the novelty memory that each step searched (the share of the distances computed)
             "novelty_fill": float(sums["stored"][i] / max(1, sums["steps"][i].sum()) / c.novelty.capacity),
         })
-    # compile_s is the first device call (compilation and its sub_steps), chunks_s all the others
-    steps_per_s = len(seeds) * (c.total_steps - agent.sub_steps) / timings["chunks_s"] if timings["chunks_s"] else None
+    # compile_s is the first device call of each call of run_octopus_development (compilation and its sub_steps),
+    # chunks_s the timed_calls others
+    steps_per_s = len(seeds) * timed_calls * agent.sub_steps / timings["chunks_s"] if timings["chunks_s"] else None
     return {"config": c.to_dict(), "seeds": seeds, "per_seed": per_seed, "per_chunk": per_chunk,
             "timings": timings, "device_steps_per_s": steps_per_s, "run": files.run_info()}

@@ -653,8 +653,19 @@ class IFIGE:
             "ex_d2": np.asarray(st.ex_d2)[:n],
         }
 
+    def checkpoint_arrays(self) -> dict[str, np.ndarray]:
+        """`to_arrays` plus what makes a graph read back with `from_arrays` continue bit for bit: `node_r2` (n,), the
+        nodes' cached radii (upper bounds after hand-overs, which `from_arrays` otherwise recomputes exactly), and
+        `bucket` (), the node slots of its arrays."""
+        out = self.to_arrays()
+        if self._state is not None:
+            out["node_r2"] = np.asarray(jax.device_get(self._state.node_r2))[: self.n_nodes]
+            out["bucket"] = np.asarray(self._state.capacity)
+        return out
+
     @classmethod
     def from_arrays(cls, arrays: dict) -> IFIGE:
+        """The graph `to_arrays` or `checkpoint_arrays` wrote (with their `node_r2` and `bucket` where given)."""
         g = cls(
             int(arrays["dim"]),
             alpha=float(arrays["alpha"]),
@@ -669,7 +680,12 @@ class IFIGE:
             raise ValueError(f"nodes must have shape (n <= {g.capacity}, {g.dim}), got {nodes.shape}")
         if n == 0:
             return g
-        st = init_state(nodes[0], _round_capacity(n, g.capacity), g.config.n_exemplars)
+        bucket = int(arrays["bucket"]) if "bucket" in arrays else _round_capacity(n, g.capacity)
+        if not n <= bucket <= g.capacity:
+            raise ValueError(f"bucket must lie in [{n}, {g.capacity}] for {n} nodes, got {bucket}")
+        r2 = np.asarray(arrays["node_r2"], np.float32) if "node_r2" in arrays else _radii(arrays["ex_time"],
+                                                                                           arrays["ex_d2"])
+        st = init_state(nodes[0], bucket, g.config.n_exemplars)
         g._state = st.replace(
             nodes=st.nodes.at[:, :n].set(nodes.T),
             valid=st.valid.at[:n].set(True),
@@ -679,7 +695,7 @@ class IFIGE:
             ex_action=st.ex_action.at[:n].set(np.asarray(arrays["ex_action"], np.int32)),
             ex_time=st.ex_time.at[:n].set(np.asarray(arrays["ex_time"], np.int32)),
             ex_d2=st.ex_d2.at[:n].set(np.asarray(arrays["ex_d2"], np.float32)),
-            node_r2=st.node_r2.at[:n].set(_radii(arrays["ex_time"], arrays["ex_d2"])),
+            node_r2=st.node_r2.at[:n].set(r2),
             step=jnp.asarray(int(arrays["step"]), jnp.int32),
         )
         return g
