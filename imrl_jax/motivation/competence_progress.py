@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from imrl_jax.config import check_bool, check_int, check_range
+from imrl_jax.config import check_int, check_range
 from imrl_jax.learn import options as opts
 from imrl_jax.motivation import novelty
 
@@ -44,13 +44,7 @@ class CompetenceProgressConfig:
         name = "CompetenceProgressConfig"
         check_int(name, "window", self.window, lo=1)
         check_range(name, "lp_ref", self.lp_ref, lo=0.0, hi=1.0, lo_open=True, leaf=True)  # tracers pass
-        check_range(name, "b", self.b, lo=0.0, lo_open=True, leaf=True)
-        check_int(name, "k", self.k, lo=1)
-        check_int(name, "capacity", self.capacity, lo=1)
-        if self.capacity < self.k:
-            raise ValueError(f"{name}.capacity must be >= {name}.k = {self.k}, got {self.capacity}")
-        check_int(name, "n_candidates", self.n_candidates, lo=1)
-        check_bool(name, "exact", self.exact)
+        novelty.check_fields(name, self)
 
 
 @struct.dataclass

@@ -37,14 +37,18 @@ class NoveltyConfig:
     exact: bool = struct.field(pytree_node=False, default=False)  # exact candidate NN distances instead of cache
 
     def __post_init__(self):
-        name = "NoveltyConfig"
-        check_range(name, "b", self.b, lo=0.0, lo_open=True, leaf=True)  # a leaf: tracers pass unchecked
-        check_int(name, "k", self.k, lo=1)
-        check_int(name, "capacity", self.capacity, lo=1)
-        if self.capacity < self.k:
-            raise ValueError(f"{name}.capacity must be >= {name}.k = {self.k}, got {self.capacity}")
-        check_int(name, "n_candidates", self.n_candidates, lo=1)
-        check_bool(name, "exact", self.exact)
+        check_fields("NoveltyConfig", self)
+
+
+def check_fields(name: str, config) -> None:
+    """Check a config's novelty fields (b, k, capacity, n_candidates, exact); errors name class `name`."""
+    check_range(name, "b", config.b, lo=0.0, lo_open=True, leaf=True)  # a leaf: tracers pass unchecked
+    check_int(name, "k", config.k, lo=1)
+    check_int(name, "capacity", config.capacity, lo=1)
+    if config.capacity < config.k:
+        raise ValueError(f"{name}.capacity must be >= {name}.k = {config.k}, got {config.capacity}")
+    check_int(name, "n_candidates", config.n_candidates, lo=1)
+    check_bool(name, "exact", config.exact)
 
 
 @struct.dataclass
