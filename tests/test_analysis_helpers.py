@@ -49,11 +49,11 @@ def test_smooth_leaves_short_or_unit_width_input_as_it_is():
 
 def test_episode_windows_clip_to_the_run_and_end_with_its_last_500_episodes():
     assert episode_windows(5_000) == [*WINDOWS, (4_500, 5_000)]
-    assert episode_windows(2_000) == [*WINDOWS, (1_500, 2_000)]
+    assert episode_windows(2_000) == [*WINDOWS[:-1], (1_500, 2_000)]  # (4000, 5000) starts after the end
     # 1 000 episodes: (1000, 2000) starts at the end and is dropped; the last 500 are (500, 1000) again
-    assert episode_windows(1_000) == [(0, 100), (0, 500), (500, 1_000)]
+    assert episode_windows(1_000) == [(0, 100), (0, 500), (0, 1_000), (500, 1_000)]
     assert episode_windows(30) == [(0, 30)]  # the --quick run: every window clips to the whole run
-    assert episode_windows(700) == [(0, 100), (0, 500), (500, 700), (200, 700)]
+    assert episode_windows(700) == [(0, 100), (0, 500), (0, 700), (500, 700), (200, 700)]
 
 
 def test_synthetic_snapshot_has_one_skill_per_ordered_pair_of_adjacent_valleys():

@@ -20,7 +20,9 @@ PAPER = {  # paper §4.1.3, Fig. 7, keyed by developmental steps (and "flat" for
     50_000: "both approach the optimum considerably faster than flat, end slightly above the optimum (steps)",
     "flat": "reaches the optimum after about 5 000 episodes",
 }
-WINDOWS = ((0, 100), (0, 500), (500, 1000), (1000, 2000))  # episode ranges [a, b) compared with flat
+# Episode ranges [a, b) compared with flat: the paper's "at first" (0-100, 0-500, 0-1 000), the middle, and the end
+# (4 000-5 000; the last 500 episodes are added by `episode_windows`).
+WINDOWS = ((0, 100), (0, 500), (0, 1000), (500, 1000), (1000, 2000), (4000, 5000))
 
 
 def episode_windows(n_episodes: int) -> list[tuple[int, int]]:
