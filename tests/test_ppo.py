@@ -124,6 +124,38 @@ def test_train_on_the_protocol_lanes_two_seeds():
     assert m["timings"]["env_steps_per_seed"] == 3 * c.batch_size
 
 
+def test_train_resumes_from_its_checkpoint_with_the_same_result(tmp_path, monkeypatch):
+    """A run stopped after its second chunk and started again ends bitwise equal to one that ran through; a
+    checkpoint of another config is refused."""
+    c = ppo.PPOConfig(n_envs=4, n_steps=8, n_minibatches=2, update_epochs=1)
+    lanes = ppo.ProtocolLanes(PhaseConfig(n_episodes=10, env=PhaseConfig().env.replace(max_steps_in_episode=10)))
+    kw = dict(total_steps=5 * c.batch_size, chunk_updates=1, progress=False)
+    ref, m_ref = ppo.train(c, lanes, lanes.default_params, [0, 1], **kw)
+    ckpt = tmp_path / "ppo.npz"
+    calls = {"n": 0}
+    real = ppo.files.write_checkpoint
+
+    def write_then_stop(*a, **k):
+        real(*a, **k)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(ppo.files, "write_checkpoint", write_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        ppo.train(c, lanes, lanes.default_params, [0, 1], checkpoint=ckpt, checkpoint_every_s=0.0, **kw)
+    monkeypatch.setattr(ppo.files, "write_checkpoint", real)
+    assert ppo.files.read_checkpoint(ckpt, None)[0]["done"] == 2
+    out, m = ppo.train(c, lanes, lanes.default_params, [0, 1], checkpoint=ckpt, **kw)
+    assert int(out.updates[0]) == 5
+    for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(out), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for k in ("reward", "entropy", "episodes"):
+        np.testing.assert_array_equal(m[k], m_ref[k])
+    with pytest.raises(ppo.files.FileFormatError, match="another run"):
+        ppo.train(c.replace(lr=1e-3), lanes, lanes.default_params, [0, 1], checkpoint=ckpt, **kw)
+
+
 def test_ppo_learns_a_task_that_starts_next_to_its_goal():
     """Task 0 (valley 0 -> 1) made easy: floors of half-width 1.0 (the start floor ends 0.09 short of the target
     floor), thrust 0.01 (above gravity: no pumping), any speed counts, 50-step episodes. A random policy needs

@@ -52,3 +52,21 @@ def test_fig7_reads_a_reference_and_refuses_a_foreign_file(tmp_path):
     files.write_json(bad, {"something": 1})
     with pytest.raises(SystemExit, match="not a reference.json"):
         F7.skills_references([bad], quiet=True)
+
+
+def test_fig7_compares_motivations_pairwise_at_each_length():
+    rng = np.random.default_rng(0)
+
+    class R:
+        def __init__(self, shift):
+            self.steps_per_episode = 1000.0 + shift + rng.normal(0, 1, (6, 40))
+
+    results = {"flat": R(0), "novelty_50000": R(0), "prediction_error_50000": R(-500),
+               "competence_progress_50000": R(300), "novelty_150000": R(0)}
+    pairs = F7.motivation_pairs(results, ["novelty", "prediction_error", "competence_progress"], [(0, 40)])
+    assert set(pairs) == {"prediction_error - novelty @ 50000", "competence_progress - novelty @ 50000",
+                          "competence_progress - prediction_error @ 50000"}  # 150k: only novelty ran
+    w = pairs["competence_progress - prediction_error @ 50000"]["0-40"]
+    direct = (results["competence_progress_50000"].steps_per_episode.mean()
+              - results["prediction_error_50000"].steps_per_episode.mean())
+    assert w["diff"] == pytest.approx(direct) and w["separated"] and w["diff_ci95"][0] > 0

@@ -155,13 +155,19 @@ def main(argv=None):
         print(f"ppo: {len(seeds)} seeds x {config.n_envs} lanes, {budget:,} env steps per seed "
               f"({budget // config.batch_size} updates)", flush=True)
         lanes = P.ProtocolLanes(phase)
-        runner, m = P.train(config, lanes, lanes.default_params, seeds, budget, chunk_updates=200)
-        spe, tasks, solved, env_steps = P.protocol_results(runner.env_state, args.episodes)
         ppo_dir.mkdir(parents=True, exist_ok=True)
+        resume = ppo_dir / "checkpoint.npz"  # an interrupted run goes on from its last minute
+        try:
+            runner, m = P.train(config, lanes, lanes.default_params, seeds, budget, chunk_updates=200,
+                                checkpoint=resume, signature=json.loads(json.dumps(meta)))
+        except files.FileFormatError as e:
+            raise SystemExit(str(e)) from None
+        spe, tasks, solved, env_steps = P.protocol_results(runner.env_state, args.episodes)
         files.write_npz(ppo_dir / files.METRICS_FILE, {
             "steps_per_episode": spe, "tasks": tasks, "solved": solved, "env_steps": env_steps,
             "episodes_finished": np.asarray(jax_count(runner)), "entropy": m["entropy"], "reward": m["reward"]})
         files.write_json(cached, meta | {"timings": m["timings"], "run": files.run_info()})
+        resume.unlink(missing_ok=True)
     results = {"flat": flat, args.label: load_setting(ppo_dir, args.episodes)}
     if args.random:
         rnd = out / "random"

@@ -375,7 +375,32 @@ def summarise(results, ref, args) -> dict:
                 cells.append(f"{w['diff']:+6.0f} [{w['diff_ci95'][0]:+.0f}, {w['diff_ci95'][1]:+.0f}] "
                              f"p={w['p_welch']:.2g}{'*' if w['separated'] else ' '}")
             print(f"  {k:{wd}s} " + "  ".join(cells))
+    pairs = motivation_pairs(results, args.motivations, windows)
+    if pairs:
+        summary["motivation_pairs"] = pairs
+        print("\nBetween motivations at the same developmental length: later − earlier, steps per episode "
+              "[95 % bootstrap CI over seeds], Welch p; * = the CI excludes 0")
+        for k, row in pairs.items():
+            print(f"  {k:{wd + 12}s} " + "  ".join(
+                f"{w['diff']:+6.0f} [{w['diff_ci95'][0]:+.0f}, {w['diff_ci95'][1]:+.0f}] p={w['p_welch']:.2g}"
+                f"{'*' if w['separated'] else ' '}" for w in row.values()))
     return summary
+
+
+def motivation_pairs(results, motivations, windows) -> dict:
+    """{"<m2> - <m1> @ <steps>": {"a-b": window_stats of m2's skills against m1's}} for each pair of motivations
+    (m1 before m2 in `motivations`) and each developmental length both ran."""
+    out = {}
+    lengths = sorted({int(k.rsplit("_", 1)[1]) for k in results if k != "flat"})
+    for d in lengths:
+        for i, m1 in enumerate(motivations):
+            for m2 in motivations[i + 1:]:
+                a, b = results.get(f"{m1}_{d}"), results.get(f"{m2}_{d}")
+                if a is None or b is None:
+                    continue
+                out[f"{m2} - {m1} @ {d}"] = {f"{lo}-{hi}": window_stats(b.steps_per_episode, a.steps_per_episode,
+                                                                         lo, hi) for lo, hi in windows}
+    return out
 
 
 def skills_references(paths, quiet: bool = False) -> dict:

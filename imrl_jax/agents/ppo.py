@@ -18,8 +18,10 @@ vmapped: `jax.vmap(init)`, `jax.vmap(update)` in one jitted call (`train`).
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import flax.linen as nn
@@ -30,6 +32,7 @@ import optax
 from flax import struct
 from flax.linen.initializers import constant
 
+from imrl_jax import files
 from imrl_jax.agents.protocol import EpisodeRecord, PhaseConfig, continue_protocol, first_task, record_init
 from imrl_jax.config import check_bool, check_choice, check_int, check_range, to_dict
 from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
@@ -385,11 +388,18 @@ def make_train(c: PPOConfig, env, env_params, total_updates: int):
 
 
 def train(c: PPOConfig, env, env_params, seeds: Sequence[int], total_steps: int, chunk_updates: int = 50,
-          progress: bool = True) -> tuple[Runner, dict[str, np.ndarray]]:
+          progress: bool = True, checkpoint: str | os.PathLike | None = None, signature: Any = None,
+          checkpoint_every_s: float = 60.0) -> tuple[Runner, dict[str, np.ndarray]]:
     """PPO for every seed (vmapped) for `total_steps` environment steps per seed, rounded down to whole updates
     (n_envs × n_steps each). The updates run in jitted chunks of `chunk_updates` (a progress line between
     chunks). Returns the runners (leaves with a leading seed axis) and the metrics (n_seeds, n_updates) plus
-    "timings" (compile_s, run_s, env_steps_per_s after the first chunk, counting every seed's steps)."""
+    "timings" (compile_s, run_s, env_steps_per_s after the first chunk, counting every seed's steps).
+
+    checkpoint: a file that holds the runners and the metrics so far, written after a chunk when
+    `checkpoint_every_s` have passed since the last write, and read at the start: an interrupted run goes on from
+    its last write and ends with the same result as an uninterrupted one (the chunks are deterministic). Its
+    signature is (the config, the seeds, the total steps, the chunk size, `signature`); another run's file raises
+    FileFormatError. The file is left in place; delete it when the results are saved."""
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct and non-empty, got {seeds}")
@@ -405,18 +415,33 @@ def train(c: PPOConfig, env, env_params, seeds: Sequence[int], total_steps: int,
     t0 = time.perf_counter()
     runners = jax.jit(jax.vmap(init))(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
     parts, done, t_first, t_after, steps_after = [], 0, None, 0.0, 0
+    sig = {"ppo": to_dict(c), "seeds": seeds, "n_updates": n_updates, "chunk_updates": int(chunk_updates),
+           "env": type(env).__name__, "extra": signature}
+    if checkpoint is not None and Path(checkpoint).exists():
+        state, runners = files.read_checkpoint(checkpoint, sig, runners)
+        done, parts = int(state["done"]), [state["metrics"]]
+        t_after, steps_after = float(state["t_after"]), int(state["steps_after"])
+        t_first = float(state["t_first"])
+        if progress:
+            print(f"  ppo: resumed from {checkpoint} at {done}/{n_updates} updates", flush=True)
+    t_saved, compiled = time.perf_counter(), False
     while done < n_updates:
         n = min(chunk_updates, n_updates - done)
         t1 = time.perf_counter()
         runners, m = run(runners, n)
         m = jax.device_get(m)
         dt = time.perf_counter() - t1
-        if t_first is None:  # the first chunk holds the compile
-            t_first = dt
+        if not compiled:  # this process's first chunk holds the compile
+            compiled, t_first = True, dt if t_first is None else t_first
         else:
             t_after, steps_after = t_after + dt, steps_after + n * c.batch_size * len(seeds)
         parts.append(m)
         done += n
+        if checkpoint is not None and done < n_updates and time.perf_counter() - t_saved >= checkpoint_every_s:
+            parts = [{k: np.concatenate([np.asarray(p[k]) for p in parts], axis=0) for k in parts[0]}]
+            files.write_checkpoint(checkpoint, sig, {"done": done, "metrics": parts[0], "t_first": t_first,
+                                                     "t_after": t_after, "steps_after": steps_after}, runners)
+            t_saved = time.perf_counter()
         if progress:
             ep = max(int(np.sum(m["episodes"])), 1)
             print(f"  ppo {done}/{n_updates} updates ({done * c.batch_size:,} steps per seed): reward/step "
