@@ -183,6 +183,36 @@ def test_a_discovery_call_ends_the_running_option_as_rechoice_says():
         dataclasses.replace(TINY, rechoice="never")
 
 
+def test_graph_transitions_exploration_feeds_ifige_only_the_exploration_steps(monkeypatch):
+    """With graph_transitions="exploration" each IFIGE update gets exactly the chunk's exploration steps of its
+    seed (metrics' explore_time_share × window, summed per chunk); with "all" every step."""
+    from imrl_jax.graph.ifige import IFIGE
+
+    seen = []
+    real = IFIGE.update
+
+    def counting(self, states, actions, next_states):
+        seen.append((id(self), len(states)))
+        return real(self, states, actions, next_states)
+
+    monkeypatch.setattr(IFIGE, "update", counting)
+    cfg = dataclasses.replace(TINY, graph_transitions="exploration")
+    res = run_development(cfg, seeds=[0, 1], progress=False)
+    owners = list(dict.fromkeys(o for o, _ in seen))
+    per_seed = np.array([[n for o, n in seen if o == own] for own in owners])  # (seeds, chunks) in seed order
+    explore = res.metrics["explore_time_share"] * TINY.window
+    want = explore.reshape(2, -1, TINY.chunk_steps // TINY.window).sum(axis=2)
+    np.testing.assert_allclose(per_seed, want)
+    assert per_seed.min() < TINY.chunk_steps  # the skills ran, so some steps were left out
+    assert res.metrics["n_nodes"][:, -1].min() >= 1
+    seen.clear()
+    run_development(dataclasses.replace(TINY, total_steps=2_000, snapshot_steps=(2_000,), graph_steps=(2_000,)),
+                    seeds=[0], progress=False)
+    assert [n for _, n in seen] == [TINY.chunk_steps] * 2
+    with pytest.raises(ValueError, match="graph_transitions must be one of all, exploration"):
+        dataclasses.replace(TINY, graph_transitions="skills")
+
+
 def test_sweep_resume_equals_uninterrupted(tmp_path):
     spec_file = tmp_path / "sweep.toml"
     spec_file.write_text(

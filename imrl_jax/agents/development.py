@@ -245,7 +245,7 @@ class DevelopmentAgent:
     def _scan_chunk(self, st: AgentState, table: SkillTable):
         c = self.config
         st, log = jax.lax.scan(lambda carry, _: self.agent_step(carry, table), st, None, length=c.chunk_steps)
-        return st, (log.s, log.action, log.s_next), self._reduce(log)
+        return st, (log.s, log.action, log.s_next, log.option), self._reduce(log)
 
     def _reduce(self, log: StepLog) -> dict[str, jax.Array]:
         """Per-window sums of the step flags, reduced on device: (n_windows,) or (n_windows, O)."""
@@ -418,7 +418,7 @@ def run_development(
     for chunk in range(start_chunk, n_chunks):
         installed = np.zeros(n, int)
         tc = time.perf_counter()
-        carry, (s, a, s2), sums = agent.run_chunk(carry, tables)
+        carry, (s, a, s2, executing), sums = agent.run_chunk(carry, tables)
         jax.block_until_ready(sums)
         dt = time.perf_counter() - tc
         timings["compile_s" if chunk == start_chunk else "chunks_s"] += dt
@@ -428,6 +428,9 @@ def run_development(
 
         ti = time.perf_counter()
         s, a, s2 = (np.asarray(x) for x in (s, a, s2))
+        if c.graph_transitions == "exploration":
+            keep = np.asarray(executing) == options.EXPLORATION
+            s, a, s2 = ([x[k][keep[k]] for k in range(n)] for x in (s, a, s2))
         # One IFIGE per seed, in threads: each update is a chain of jitted calls that release the GIL
         # (measured: 1.8x on 2 cores; results are identical to running them one after another).
         with ThreadPoolExecutor(max_workers=workers) as pool:

@@ -83,6 +83,7 @@ class OGAHCConfig:
 
 
 RECHOICE = ("always", "changed")  # DevelopmentConfig.rechoice
+GRAPH_TRANSITIONS = ("all", "exploration")  # DevelopmentConfig.graph_transitions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +106,9 @@ class DevelopmentConfig:
     # chooses anew without updating it; "changed" lets it run on unless its slot got a new skill or lost its skill
     # (then the top level chooses anew at the current state).
     rechoice: str = dataclasses.field(default="always", metadata={"added": True})
+    # Which transitions IFIGE sees: "all" (§3.2.2: "for any encountered transition"), or "exploration": only the
+    # exploration option's, so the graph's edges follow the domain under random actions, not a practised skill.
+    graph_transitions: str = dataclasses.field(default="all", metadata={"added": True})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)
     novelty: NoveltyConfig = dataclasses.field(default_factory=NoveltyConfig)
@@ -126,6 +130,9 @@ class DevelopmentConfig:
         motivation_base.get(self.motivation)  # raises for an unknown name
         if self.rechoice not in RECHOICE:
             raise ValueError(f"{name}.rechoice must be one of {', '.join(RECHOICE)}, got {self.rechoice!r}")
+        if self.graph_transitions not in GRAPH_TRANSITIONS:
+            raise ValueError(f"{name}.graph_transitions must be one of {', '.join(GRAPH_TRANSITIONS)}, got "
+                             f"{self.graph_transitions!r}")
         check_qlearning(self.qlearning, name)  # Python numbers in range (the leaves' own check lets arrays pass)
         for f in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
             check_int(name, f, getattr(self, f), lo=1)
