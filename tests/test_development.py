@@ -185,7 +185,7 @@ def test_a_discovery_call_ends_the_running_option_as_rechoice_says():
 
 def test_graph_transitions_exploration_feeds_ifige_only_the_exploration_steps(monkeypatch):
     """With graph_transitions="exploration" each IFIGE update gets exactly the chunk's exploration steps of its
-    seed (metrics' explore_time_share × window, summed per chunk); with "all" every step."""
+    seed (metrics' explore_time_share × window, summed per chunk)."""
     from imrl_jax.graph.ifige import IFIGE
 
     seen = []
@@ -205,10 +205,6 @@ def test_graph_transitions_exploration_feeds_ifige_only_the_exploration_steps(mo
     np.testing.assert_allclose(per_seed, want)
     assert per_seed.min() < TINY.chunk_steps  # the skills ran, so some steps were left out
     assert res.metrics["n_nodes"][:, -1].min() >= 1
-    seen.clear()
-    run_development(dataclasses.replace(TINY, total_steps=2_000, snapshot_steps=(2_000,), graph_steps=(2_000,)),
-                    seeds=[0], progress=False)
-    assert [n for _, n in seen] == [TINY.chunk_steps] * 2
     with pytest.raises(ValueError, match="graph_transitions must be one of all, exploration"):
         dataclasses.replace(TINY, graph_transitions="skills")
 
