@@ -236,12 +236,16 @@ def _default(f: dataclasses.Field) -> Any:
 
 
 def added_at_default(config: Any, f: dataclasses.Field) -> bool:
-    """Whether field `f` of `config` is marked `metadata={"added": True}` and holds its default value (a nested
+    """Whether field `f` of `config` is marked `metadata={"added": True}` and holds the value that runs written
+    before it existed had: `metadata["legacy"]` where given (a default changed since), else its default (a nested
     config made by its default factory included)."""
     if not f.metadata.get("added"):
         return False
-    default = _default(f)
-    return default is not dataclasses.MISSING and getattr(config, f.name) == default
+    default = f.metadata["legacy"] if "legacy" in f.metadata else _default(f)
+    value = getattr(config, f.name)
+    if isinstance(default, tuple) and isinstance(value, list | tuple):
+        value = tuple(value)
+    return default is not dataclasses.MISSING and value == default
 
 
 def identity_dict(config: Any) -> dict[str, Any]:

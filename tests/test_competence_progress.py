@@ -261,9 +261,12 @@ def test_bad_config_raises_naming_class_field_value_and_rule():
 
 
 def test_default_config_keeps_its_hash_and_motivation_config_follows_the_name():
-    # the hashes of the default configs from before competence progress existed (their cached runs' folders)
-    assert config_hash(DevelopmentConfig()) == "0a86e849be"
-    assert config_hash(DevelopmentConfig(motivation="prediction_error")) == "6feb25ba40"
+    # the hashes of the default configs from before competence progress existed (their cached runs' folders); the
+    # graph weights changed default later, and at their earlier value (1, 1) the configs keep those hashes
+    old = (1.0, 1.0)
+    assert config_hash(DevelopmentConfig(graph_weights=old)) == "0a86e849be"
+    assert config_hash(DevelopmentConfig(motivation="prediction_error", graph_weights=old)) == "6feb25ba40"
+    assert config_hash(DevelopmentConfig()) != "0a86e849be"  # runs under the new default are not taken for old ones
     changed = dataclasses.replace(DevelopmentConfig(), competence_progress=CompetenceProgressConfig(window=5))
     assert config_hash(changed) != config_hash(DevelopmentConfig())  # a changed value is part of the identity
     for name in base.REGISTRY:

@@ -338,3 +338,51 @@ def test_processes_split_the_seeds_and_merge_to_the_same_run(novelty_run, tmp_pa
         develop(TINY, seeds=[0, 1], processes=0)
     with pytest.raises(ValueError, match="callback"):
         develop(TINY, seeds=[0, 1], processes=2, callback=print)
+
+
+def test_a_larger_layout_builds_its_graph_in_per_valley_coordinates(tmp_path):
+    """3 × 3 valleys: capacities grow with the layout, IFIGE sees the scaled states ⊙ the graph scale (positions
+    per valley, then the weights), the snapshot's tables carry that scale, the kept graph is in the scaled state,
+    and the device's nearest cluster is the weighted nearest node; graph_scale "layout" drops the per-valley part."""
+    from imrl_jax.envs.multivalley import MultiValley
+
+    cfg = dataclasses.replace(TINY, n_valleys=3, total_steps=3_000, snapshot_steps=(3_000,), graph_steps=(2_000,))
+    assert (cfg.node_capacity, cfg.option_capacity) == (576, 108)
+    pos, vel = cfg.graph_weights
+    w = MultiValley(3).graph_scale * np.array([pos, pos, vel, vel], np.float32)
+    np.testing.assert_allclose(w, [2.1, 2.1, 0.7, 0.7], rtol=1e-6)  # 3/2 per valley, then the default weights
+    np.testing.assert_array_equal(cfg.graph_scale_vector(), w)
+    first = {}
+
+    def look(info):  # the first chunk: its transitions (the agent's scaled states) and the graph they built
+        if not first:
+            arr = info["graphs"][0].to_arrays()
+            first.update(s=np.asarray(info["transitions"][0][0]), ex=arr["ex_s"][arr["ex_time"] >= 0])
+
+    res = run_development(cfg, seeds=[0], out=tmp_path / "v", progress=False, callback=look)
+    assert len(first["ex"]) >= 25
+    # every exemplar IFIGE holds is one of the chunk's states ⊙ graph_scale, not the state itself
+    d_scaled = np.abs(first["ex"][:, None, :] - (first["s"] * w)[None]).max(-1).min(1)
+    d_plain = np.abs(first["ex"][:, None, :] - first["s"][None]).max(-1).min(1)
+    assert d_scaled.max() < 1e-6 and np.median(d_plain) > 1e-3
+    snap = load_snapshot(tmp_path / "v" / "snapshot_3000.npz")
+    np.testing.assert_array_equal(snap["table/scale"][0], w)
+    kept = res.graphs[2_000][0]
+    np.testing.assert_array_equal(kept["scale"], w)
+    assert kept["nodes"][:, :2].max() <= 1.0 + 1e-5
+    import jax.numpy as jnp
+
+    from imrl_jax.learn import options as opt
+    table = opt.SkillTable(**{f: jnp.asarray(snap[f"table/{f}"][0]) for f in
+                              ("nodes", "node_cluster", "node_valid", "option_src", "option_dst", "option_valid",
+                               "scale")})
+    nodes, valid, cl = (np.asarray(snap[f"table/{f}"][0]) for f in ("nodes", "node_valid", "node_cluster"))
+    rng = np.random.default_rng(0)
+    for s in rng.random((50, 4)).astype(np.float32):
+        d2 = np.where(valid, ((nodes - s * w) ** 2).sum(1), np.inf)
+        assert int(opt.nearest_cluster(table, jnp.asarray(s))) == int(cl[np.argmin(d2)])
+    flat = dataclasses.replace(cfg, graph_scale="layout")
+    np.testing.assert_allclose(flat.graph_scale_vector(), [pos, pos, vel, vel])
+    assert dataclasses.replace(flat, graph_weights=(1.0, 1.0)).graph_scale_vector() is None
+    with pytest.raises(ValueError, match="graph_scale must be one of valley, layout"):
+        dataclasses.replace(cfg, graph_scale="grid")

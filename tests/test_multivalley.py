@@ -239,6 +239,28 @@ def test_tasks_bounds_and_actions(n):
         np.testing.assert_array_equal(env.actions[a], [dx, dy])
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_graph_scale_puts_adjacent_valley_centres_half_a_unit_apart(n):
+    """In the graph's coordinates (scaled state ⊙ graph_scale) neighbouring valley centres are 0.5 apart on every
+    layout (as on the 2 × 2 domain scaled to [0, 1]) and velocities keep their [0, 1] scaling."""
+    from imrl_jax.envs.scaling import scale
+
+    env = MultiValley(n)
+    w = env.graph_scale
+    assert w.shape == (4,) and w.dtype == np.float32
+    low, high = env.bounds
+    centres = np.array([np.asarray(env.valley_centre(v)) for v in range(n * n)])
+    g = np.asarray(scale(np.concatenate([centres, np.zeros_like(centres)], 1), env.bounds)) * w
+    for a in range(n * n):
+        for b in range(n * n):
+            if abs(a % n - b % n) + abs(a // n - b // n) == 1:
+                assert abs(np.linalg.norm(g[a, :2] - g[b, :2]) - 0.5) < 1e-5
+    vel = np.asarray(scale(np.array([0.0, 0.0, high[2], low[3]]), env.bounds)) * w
+    np.testing.assert_allclose(vel[2:], [1.0, 0.0], atol=1e-6)
+    if n == 2:
+        np.testing.assert_array_equal(w, np.ones(4, np.float32))
+
+
 def test_paper_has_twelve_tasks_and_paper_constants(env):
     assert env.n_tasks == 12
     p = env.default_params

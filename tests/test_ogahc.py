@@ -696,3 +696,23 @@ def test_keep_cores_starts_from_the_pre_partition_so_an_established_cluster_does
                                   ogahc(g2, "random_walk").labels)
     with pytest.raises(TypeError, match="keep_cores must be a bool"):
         ogahc(g2, "random_walk", keep_cores="yes")
+
+
+def test_action_balanced_gives_every_action_of_a_node_the_same_share():
+    """By hand: node 0 holds three exemplars of action 0 (to node 1) and one of action 1 (to node 2); balanced, each
+    action carries half of the node's 4 exemplars. Node 1 (one action only) is unchanged; totals are kept."""
+    from imrl_jax.graph.transition_graph import TransitionGraph, action_balanced
+
+    nodes = np.zeros((3, 2))
+    g = TransitionGraph.from_edges(nodes, src=[0, 0, 0, 0, 1, 1], dst=[1, 1, 1, 2, 0, 2], actions=[0, 0, 0, 1, 2, 2],
+                                   n_actions=4)
+    b = action_balanced(g)
+    c = b.counts.toarray()
+    np.testing.assert_allclose(c[0], [0.0, 2.0, 2.0])
+    np.testing.assert_allclose(c[1], [1.0, 0.0, 1.0])
+    np.testing.assert_allclose(c.sum(1), g.counts.toarray().sum(1))
+    np.testing.assert_allclose(sum(a.toarray() for a in b.action_counts), c)
+    np.testing.assert_allclose(b.action_counts[0].toarray()[0], [0.0, 2.0, 0.0])
+    bad = TransitionGraph(nodes=nodes, counts=g.counts, action_counts=(g.action_counts[0],))
+    with pytest.raises(ValueError, match="sum to the pooled counts"):
+        action_balanced(bad)

@@ -273,3 +273,40 @@ def test_near_rows_of_small_and_empty_tables():
     assert tuple(int(v) for v in opt.nearest_node_frozen(empty, jnp.zeros(4))) == (-1, 0)
     with pytest.raises(ValueError, match="n_near"):
         opt.frozen_nodes(table, n_near=-1)
+
+
+def test_a_graph_scale_weights_every_nearest_node_search():
+    """With `SkillTable.scale` the nodes are in graph coordinates and a scaled state s is compared as s ⊙ scale:
+    `nearest_cluster`, the frozen search and the local search of `near` rows all give the numpy answer of that
+    weighted problem, which differs from the unweighted one on some queries."""
+    rng = np.random.default_rng(11)
+    n, w = 120, np.array([1.5, 1.5, 1.0, 1.0], np.float32)
+    states = rng.random((n, 4)).astype(np.float32)
+    nodes = states * w  # graph coordinates
+    cluster = rng.integers(0, 9, n)
+    valid = rng.random(n) < 0.9
+    table = opt.SkillTable(nodes=jnp.asarray(nodes), node_cluster=jnp.asarray(np.where(valid, cluster, -1)),
+                           node_valid=jnp.asarray(valid), option_src=jnp.full(2, -1), option_dst=jnp.full(2, -1),
+                           option_valid=jnp.array([True, False]), scale=jnp.asarray(w))
+    fn = opt.frozen_nodes(table, n_near=8)
+    assert fn.scale is not None
+    full = jax.jit(opt.nearest_node_frozen)
+    local = jax.jit(lambda f, a, s: (opt.near_inside(f, opt.near_row(f, a), s),
+                                     opt.nearest_near(f, opt.near_row(f, a), s)))
+    differ = inside = 0
+    for _ in range(300):
+        s = rng.random(4).astype(np.float32)
+        want = _ref_node(nodes, valid, s * w)
+        differ += want != _ref_node(nodes / w, valid, s)
+        assert int(opt.nearest_cluster(table, jnp.asarray(s))) == int(cluster[want])
+        c, i = full(fn, jnp.asarray(s))
+        assert (int(c), int(i)) == (int(cluster[want]), want)
+        ok, (c2, i2) = local(fn, jnp.asarray(want), jnp.asarray(s))
+        if bool(ok):
+            inside += 1
+            assert (int(c2), int(i2)) == (int(cluster[want]), want)
+    assert differ > 0 and inside > 0
+    empty = opt.SkillTable.empty(8, 2, 4, scale=w)
+    assert np.allclose(np.asarray(empty.scale), w)
+    built, _ = opt.build(nodes[:10], np.zeros(10, int), [], None, 16, 2, scale=w)
+    assert np.allclose(np.asarray(built.scale), w) and opt.SkillTable.empty(8, 2, 4).scale is None

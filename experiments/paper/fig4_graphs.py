@@ -88,10 +88,14 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from imrl_jax.agents.development import DevelopmentConfig
     from imrl_jax.analysis.plots import plot_transition_graph
 
     steps = sorted(args.steps)
     s, a, sn, env = random_exploration(steps[-1], args.seed)
+    w = DevelopmentConfig().graph_scale_vector()  # the agent's graph coordinates (docs/ogahc.md)
+    w = np.ones(4, np.float32) if w is None else w
+    s, sn = s * w, sn * w
     graph = IFIGE(dim=4, start_state=s[0])
     os.makedirs(args.out, exist_ok=True)
     fig, axes = plt.subplots(1, len(steps), figsize=(5 * len(steps), 5))
@@ -102,7 +106,7 @@ def main(argv=None):
         graph.update(s[done:n], a[done:n], sn[done:n])
         done = n
         tg = graph.transition_graph()
-        labels = node_valleys(env, tg.nodes)
+        labels = node_valleys(env, tg.nodes / w)
         plot_transition_graph(tg, labels, ax=ax, label_name="valley")
         ax.set_title(f"{n} steps: {tg.n_nodes} nodes")
         tqdm.write(f"{n:>7} steps: {tg.n_nodes} nodes, {int(tg.counts.nnz)} edges "

@@ -68,10 +68,13 @@ def random_records(cfg: DevelopmentConfig, seeds: list[int], steps: list[int]) -
     env = MultiValley(cfg.n_valleys)
     period = cfg.ogahc.period
     states, actions = random_walk(seeds, cfg.total_steps, cfg.n_valleys)
+    gscale = cfg.graph_scale_vector()
     out: dict[int, list[dict]] = {t: [] for t in steps}
     for k in tqdm(range(len(seeds)), desc="random exploration", unit="seed"):
         s, a = states[k], actions[k]
-        graph = IFIGE(4, cfg.ifige.alpha, cfg.ifige.zeta, cfg.ifige.n_exemplars, capacity=cfg.capacity_nodes,
+        if gscale is not None:  # the graph's coordinates (DevelopmentConfig.graph_scale)
+            s = np.asarray(s) * gscale
+        graph = IFIGE(4, cfg.ifige.alpha, cfg.ifige.zeta, cfg.ifige.n_exemplars, capacity=cfg.node_capacity,
                       n_actions=env.n_actions)
         part = None
         for t in range(period, cfg.total_steps + 1, period):
@@ -79,8 +82,8 @@ def random_records(cfg: DevelopmentConfig, seeds: list[int], steps: list[int]) -
             tg = graph.transition_graph()
             part, sk = discover(tg, part, cfg)
             if t in out:
-                visited = np.unique(node_valleys(env, s[: t + 1]))
-                out[t].append(_record(env, tg.nodes, part.labels, part.established, sk, visited))
+                visited = np.unique(node_valleys(env, states[k][: t + 1]))
+                out[t].append(_record(env, tg.nodes, part.labels, part.established, sk, visited, gscale))
     return out
 
 
@@ -100,6 +103,8 @@ def development_records(cfg: DevelopmentConfig, seeds: list[int], steps: list[in
             graph = IFIGE.from_arrays({key.split("/", 2)[2]: snap[key] for key in snap
                                        if key.startswith(f"ifige/{k}/")})
             nodes = graph.transition_graph().nodes
+            if "table/scale" in snap:  # graph coordinates back to the scaled state
+                nodes = nodes / np.asarray(snap["table/scale"][k], np.float64)
             labels = np.asarray(snap[f"labels/{k}"])
             ids, cnt = np.unique(labels, return_counts=True)
             est = ids[cnt >= cfg.ogahc.min_cluster_size]
@@ -131,17 +136,22 @@ def replay_records(cfg: DevelopmentConfig, folder: str, steps: list[int]) -> dic
             n = rec["nodes"].shape[0]
             c = sp.csr_matrix((rec["edge_counts"].astype(np.float64), (rec["edges"][0], rec["edges"][1])),
                               shape=(n, n))
-            tg = TransitionGraph(nodes=rec["nodes"].astype(np.float64), counts=c, action_counts=(c,))
+            # kept graphs hold the scaled state; OGAHC works in the graph's coordinates (nodes ⊙ scale)
+            scale = rec.get("scale")
+            nodes = rec["nodes"].astype(np.float64) * (1.0 if scale is None else scale.astype(np.float64))
+            tg = TransitionGraph(nodes=nodes, counts=c, action_counts=(c,))
             if n < 2:
                 continue
             part, sk = discover(tg, part, cfg)
             if t in out:
                 out[t].append(_record(env, tg.nodes, part.labels, part.established, sk,
-                                      np.unique(node_valleys(env, tg.nodes))))
+                                      np.unique(node_valleys(env, rec["nodes"])), scale))
     return out
 
 
-def _record(env, nodes_scaled, labels, established, skills, visited) -> dict:
+def _record(env, nodes_graph, labels, established, skills, visited, scale=None) -> dict:
+    """One seed's arrays; nodes_graph in the graph's coordinates (the scaled state ⊙ `scale`, or itself)."""
+    nodes_scaled = nodes_graph if scale is None else np.asarray(nodes_graph) / np.asarray(scale, np.float64)
     return {
         "nodes": np.asarray(unscale(np.asarray(nodes_scaled, np.float64), env.bounds), np.float64),
         "labels": np.asarray(labels, np.int64),

@@ -60,6 +60,7 @@ from imrl_jax.envs.multivalley import EnvParams, EnvState, MultiValley
 from imrl_jax.envs.scaling import scale
 from imrl_jax.graph.ifige import IFIGE
 from imrl_jax.graph.ogahc import Partition, ogahc
+from imrl_jax.graph.transition_graph import action_balanced
 from imrl_jax.learn import cmac, options, qlearning, traces
 from imrl_jax.learn.options import SkillTable
 from imrl_jax.learn.qlearning import SMDPReturn
@@ -128,7 +129,7 @@ class DevelopmentAgent:
     def init(self, key: jax.Array) -> AgentState:
         c = self.config
         k_opt, k_top, k_env, k_run = jax.random.split(key, 4)
-        o = c.capacity_options
+        o = c.option_capacity
         option_cmac = cmac.make(k_opt, c.options.resolutions, c.options.n_tilings, n_codings=o)
         top_cmac = cmac.make(k_top, c.top_resolutions, c.options.n_tilings, n_codings=1)
         _, env_state = self.env.reset(k_env, self.params, -1)
@@ -162,7 +163,7 @@ class DevelopmentAgent:
         q = c.qlearning
         k_next, k_u, k_mem = jax.random.split(st.key, 3)
         # All of this step's uniform variates in one call (each call is a loop of its own on CPU).
-        n_o, n_a = c.capacity_options, self.env.n_actions
+        n_o, n_a = c.option_capacity, self.env.n_actions
         u = jax.random.uniform(k_u, (n_o + n_a + 4,))
         u_choice, u_eps, u_rand, u_beta = u[: n_o + 1], u[n_o + 1 : n_o + n_a + 2], u[-2], u[-1]
 
@@ -256,7 +257,7 @@ class DevelopmentAgent:
         def win(x):
             return x.reshape((n_win, w) + x.shape[1:]).sum(axis=1)
 
-        onehot = jax.nn.one_hot(log.option, c.capacity_options, dtype=jnp.int32)
+        onehot = jax.nn.one_hot(log.option, c.option_capacity, dtype=jnp.int32)
         success = (log.outcome == options.SUCCESS).astype(jnp.int32)
         failure = (log.outcome == options.FAILURE).astype(jnp.int32)
         chose = log.chose.astype(jnp.int32)
@@ -279,7 +280,7 @@ class DevelopmentAgent:
         option_w = jnp.where(fresh[:, None, None, None], init_o, st.option_w)
         top_w = jnp.where(fresh[None, :, None, None], init_t, st.top_w)
         memory = st.memory
-        for slot in range(c.capacity_options):  # static loop: a handful of masked resets, only between chunks
+        for slot in range(c.option_capacity):  # static loop: a handful of masked resets, only between chunks
             reset = self.mechanism.reset_option(memory, slot)
             memory = jax.tree.map(lambda a, b, f=fresh[slot]: jnp.where(f, a, b), reset, memory)
         if c.rechoice == "always":
@@ -333,6 +334,8 @@ def discover(
 ) -> tuple[Partition, list[tuple[int, int]]]:
     """OGAHC on one seed's graph, constrained by its previous partition; returns (partition, skills)."""
     oc = config.ogahc
+    if oc.balance_actions:
+        graph = action_balanced(graph)
     partition = ogahc(
         graph, oc.linkage, psi=oc.psi, previous=previous, zeta=config.ifige.zeta,
         min_cluster_size=oc.min_cluster_size, min_skill_count=oc.min_skill_count, skill_ratio=oc.skill_ratio,
@@ -384,9 +387,10 @@ def run_development(
     t0 = time.perf_counter()
     shard = seed_sharding(n)
     carry = shard(agent.init_batch(seeds))
-    tables = shard(options.stack([SkillTable.empty(c.capacity_nodes, c.capacity_options, agent.dim)] * n))
+    gscale = c.graph_scale_vector()  # the graph's coordinates are s ⊙ gscale (None: s itself)
+    tables = shard(options.stack([SkillTable.empty(c.node_capacity, c.option_capacity, agent.dim, gscale)] * n))
     graphs = [
-        IFIGE(agent.dim, c.ifige.alpha, c.ifige.zeta, c.ifige.n_exemplars, capacity=c.capacity_nodes,
+        IFIGE(agent.dim, c.ifige.alpha, c.ifige.zeta, c.ifige.n_exemplars, capacity=c.node_capacity,
               n_actions=env.n_actions)
         for _ in seeds
     ]
@@ -431,16 +435,17 @@ def run_development(
         if c.graph_transitions == "exploration":
             keep = np.asarray(executing) == options.EXPLORATION
             s, a, s2 = ([x[k][keep[k]] for k in range(n)] for x in (s, a, s2))
+        gs, gs2 = (s, s2) if gscale is None else ([x * gscale for x in s], [x * gscale for x in s2])
         # One IFIGE per seed, in threads: each update is a chain of jitted calls that release the GIL
         # (measured: 1.8x on 2 cores; results are identical to running them one after another).
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(IFIGE.update, graphs, s, a, s2))
+            list(pool.map(IFIGE.update, graphs, gs, a, gs2))
         timings["ifige_s"] += time.perf_counter() - ti
 
         if steps_done % c.ogahc.period == 0:
             to = time.perf_counter()
             new_tables = []
-            fresh = np.zeros((n, c.capacity_options), bool)
+            fresh = np.zeros((n, c.option_capacity), bool)
             for i, g in enumerate(graphs):
                 graph = g.transition_graph()
                 if graph.n_nodes < 2:
@@ -449,14 +454,14 @@ def run_development(
                 partitions[i], skill_lists[i] = discover(graph, partitions[i], c)
                 labels = option_labels(partitions[i], graph.nodes, c.ogahc.absorb_fragments)
                 table, new_slots = options.build(
-                    graph.nodes, labels, skill_lists[i], slots[i], c.capacity_nodes,
-                    c.capacity_options,
+                    graph.nodes, labels, skill_lists[i], slots[i], c.node_capacity,
+                    c.option_capacity, scale=gscale,
                 )
                 fresh[i, options.fresh_slots(slots[i], new_slots)] = True
                 slots[i] = new_slots
                 new_tables.append(table)
                 if steps_done in c.graph_steps:
-                    graphs_kept.setdefault(steps_done, []).append(_graph_record(env, graph, partitions[i]))
+                    graphs_kept.setdefault(steps_done, []).append(_graph_record(env, graph, partitions[i], gscale))
             tables = shard(options.stack(new_tables))
             carry = agent.reset_slots(carry, fresh, tables)
             installed = fresh.sum(axis=1)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
+
 from imrl_jax.agents.protocol import check_qlearning
 from imrl_jax.config import (
     ConfigTypeError,
@@ -60,6 +62,10 @@ class OGAHCConfig:
     # [D] (docs/ogahc.md) §3.2.2's pre-partition as the start of the agglomeration: the constrained nodes of one
     # established cluster start merged, so a cluster, once established, does not split later
     keep_cores: bool = dataclasses.field(default=False, metadata={"added": True})
+    # [D] (docs/ogahc.md) each node's exemplar transitions weighted so that every action it holds counts alike
+    # (`transition_graph.action_balanced`): the crossing probabilities of a walk under random actions, not under the
+    # skills being practised where the exemplars were gathered
+    balance_actions: bool = dataclasses.field(default=False, metadata={"added": True})
 
     def __post_init__(self):
         name = "OGAHCConfig"
@@ -80,9 +86,11 @@ class OGAHCConfig:
         check_choice(name, "prune_by", self.prune_by, PRUNE_BY)
         check_bool(name, "core_constraints", self.core_constraints)
         check_bool(name, "keep_cores", self.keep_cores)
+        check_bool(name, "balance_actions", self.balance_actions)
 
 
 RECHOICE = ("always", "changed")  # DevelopmentConfig.rechoice
+GRAPH_SCALES = ("valley", "layout")  # DevelopmentConfig.graph_scale
 GRAPH_TRANSITIONS = ("all", "exploration")  # DevelopmentConfig.graph_transitions
 
 
@@ -98,8 +106,10 @@ class DevelopmentConfig:
     window: int = 1_000  # steps per metric window (must divide chunk_steps)
     top_resolutions: tuple[int, ...] = (5, 5, 3, 3)  # §4.1.2: top-level policy 5²·3² tiles
     top_init_value: float = 0.0  # §4.1.2: top-level values initialised to 0
-    capacity_nodes: int = 1024  # static node capacity of the skill table / IFIGE graph
-    capacity_options: int = 32  # static option slots (slot 0 = exploration)
+    # Static capacities per 2 × 2 block of valleys: a layout of n × n valleys gets ⌈value · n² / 4⌉
+    # (`node_capacity`, `option_capacity`), so a larger layout is not cut off at the paper's domain's sizes.
+    capacity_nodes: int = 1024  # node capacity of the skill table / IFIGE graph
+    capacity_options: int = 32  # option slots (slot 0 = exploration)
     snapshot_steps: tuple[int, ...] = (10_000, 30_000, 50_000, 100_000, 150_000)  # for the task phase
     graph_steps: tuple[int, ...] = (20_000, 30_000, 50_000)  # graphs kept for Fig. 4
     # What a discovery call does to the running option (the paper does not say): "always" ends it and the top level
@@ -109,6 +119,17 @@ class DevelopmentConfig:
     # Which transitions IFIGE sees: "all" (§3.2.2: "for any encountered transition"), or "exploration": only the
     # exploration option's, so the graph's edges follow the domain under random actions, not a practised skill.
     graph_transitions: str = dataclasses.field(default="all", metadata={"added": True})
+    # The graph's coordinates (IFIGE, OGAHC, the skills' nearest node): "valley" scales the positions per valley,
+    # one valley spacing = ½ unit on every layout (`MultiValley.graph_scale`), so ζ and the node density per valley
+    # are the 2 × 2 domain's on any n × n; "layout" uses the agent's [0, 1] view of the whole layout (coarser per
+    # valley as n grows). Identical on the paper's 2 × 2 domain.
+    graph_scale: str = dataclasses.field(default="valley", metadata={"added": True})
+    # [D] factors on top of graph_scale for the (positions, velocities) of the graph's coordinates; (1, 1) is the
+    # [0, 1]-scaled 2 × 2 domain. (1.4, 0.7): IFIGE nodes (ζ = 0.3, §4.1.2) 1.4× narrower in position and 1.4×
+    # wider in velocity, at 0.96 of the volume, so a node no longer straddles a ridge: the four valleys and their 8
+    # skills on 19 / 18 of 20 seeds instead of 17 / 17 (docs/ogahc.md). Runs written before had (1, 1).
+    graph_weights: tuple[float, float] = dataclasses.field(default=(1.4, 0.7),
+                                                           metadata={"added": True, "legacy": (1.0, 1.0)})
     options: OptionConfig = dataclasses.field(default_factory=OptionConfig)
     qlearning: QLearningConfig = dataclasses.field(default_factory=QLearningConfig)
     novelty: NoveltyConfig = dataclasses.field(default_factory=NoveltyConfig)
@@ -133,6 +154,13 @@ class DevelopmentConfig:
         if self.graph_transitions not in GRAPH_TRANSITIONS:
             raise ValueError(f"{name}.graph_transitions must be one of {', '.join(GRAPH_TRANSITIONS)}, got "
                              f"{self.graph_transitions!r}")
+        if (not isinstance(self.graph_weights, tuple | list) or len(self.graph_weights) != 2
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) and np.isfinite(x) and x > 0
+                           for x in self.graph_weights)):
+            raise ValueError(f"{name}.graph_weights must be two finite numbers > 0 (positions, velocities), got "
+                             f"{self.graph_weights!r}")
+        if self.graph_scale not in GRAPH_SCALES:
+            raise ValueError(f"{name}.graph_scale must be one of {', '.join(GRAPH_SCALES)}, got {self.graph_scale!r}")
         check_qlearning(self.qlearning, name)  # Python numbers in range (the leaves' own check lets arrays pass)
         for f in ("total_steps", "chunk_steps", "window", "capacity_nodes", "capacity_options", "n_valleys"):
             check_int(name, f, getattr(self, f), lo=1)
@@ -181,6 +209,25 @@ class DevelopmentConfig:
             if f not in kwargs and isinstance(total_steps, int):
                 kwargs[f] = tuple(s for s in defaults[f] if s <= total_steps)
         return DevelopmentConfig(total_steps=total_steps, **kwargs)
+
+    @property
+    def node_capacity(self) -> int:
+        """Node capacity of this layout's graphs and skill tables: ⌈capacity_nodes · n_valleys² / 4⌉, at least
+        capacity_nodes."""
+        return max(self.capacity_nodes, -(-self.capacity_nodes * self.n_valleys**2 // 4))
+
+    @property
+    def option_capacity(self) -> int:
+        """Option slots of this layout: ⌈capacity_options · n_valleys² / 4⌉, at least capacity_options."""
+        return max(self.capacity_options, -(-self.capacity_options * self.n_valleys**2 // 4))
+
+    def graph_scale_vector(self) -> np.ndarray | None:
+        """(4,) float32 per-dimension factors from the agent's scaled state to the graph's coordinates, or None
+        where they are all 1 (the 2 × 2 domain, or graph_scale "layout": the graph is the scaled state itself)."""
+        pos, vel = self.graph_weights
+        w = (np.ones(4, np.float32) if self.graph_scale == "layout" else MultiValley(self.n_valleys).graph_scale)
+        w = w * np.array([pos, pos, vel, vel], np.float32)
+        return None if np.all(w == 1.0) else w
 
     @property
     def motivation_config(self):

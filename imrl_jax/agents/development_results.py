@@ -52,14 +52,18 @@ def _label_valleys(env: MultiValley, nodes_scaled: np.ndarray) -> np.ndarray:
     return env.valley_index(np.asarray(raw[:, :2]))  # numpy: no compile per graph size
 
 
-def _graph_record(env, graph, partition) -> dict[str, np.ndarray]:
+def _graph_record(env, graph, partition, scale=None) -> dict[str, np.ndarray]:
+    """One kept graph: nodes in the scaled state (the graph's coordinates divided by `scale`), edges, labels."""
     coo = graph.counts.tocoo()
+    nodes = graph.nodes if scale is None else graph.nodes / np.asarray(scale, np.float64)
+    extra = {} if scale is None else {"scale": np.asarray(scale, np.float32)}  # graph coordinates = nodes ⊙ scale
     return {
-        "nodes": graph.nodes.astype(np.float32),
+        **extra,
+        "nodes": nodes.astype(np.float32),
         "edges": np.stack([coo.row, coo.col]).astype(np.int32),
         "edge_counts": coo.data.astype(np.float32),
         "labels": (partition.labels if partition is not None else np.full(graph.n_nodes, -1)).astype(np.int32),
-        "valley": _label_valleys(env, graph.nodes).astype(np.int32),
+        "valley": _label_valleys(env, nodes).astype(np.int32),
     }
 
 
@@ -172,7 +176,8 @@ def skill_arrays(tables, graphs, partitions, slots) -> dict[str, np.ndarray]:
     """The snapshot entries of the skill discovery, shared by both domains: table/<field> (the skill tables, a
     leading seed axis), and per seed i ifige/i/<field> (the graph), labels/i (the partition, where there is one)
     and slots/i (k, 3) the (source, target, slot) map."""
-    arrays = {f"table/{k}": np.asarray(v) for k, v in jax.device_get(tables.__dict__).items()}
+    # table/scale only where the tables carry a graph scale (SkillTable.scale; absent means none)
+    arrays = {f"table/{k}": np.asarray(v) for k, v in jax.device_get(tables.__dict__).items() if v is not None}
     for i, (g, p, sl) in enumerate(zip(graphs, partitions, slots, strict=True)):
         for k, v in g.to_arrays().items():
             arrays[f"ifige/{i}/{k}"] = v
@@ -229,4 +234,4 @@ def _check_metric_shapes(path: Path, arrays: dict[str, np.ndarray], config: Deve
             files.check_shape(path, f"metric/{name}", arrays[f"metric/{name}"], (n_seeds, n_chunks))
     for k, v in arrays.items():
         if k.startswith("per_skill/"):
-            files.check_shape(path, k, v, (n_seeds, n_win, config.capacity_options))
+            files.check_shape(path, k, v, (n_seeds, n_win, config.option_capacity))

@@ -89,6 +89,11 @@ def skills_from_snapshot(snap: Mapping[str, np.ndarray], index: int, config, nam
         raise ValueError(f"{name}: option_offsets per seed has shape {off.shape}, expected "
                          f"{(w.shape[0], oc.n_tilings, env.obs_dim)}: snapshot/config mismatch")
     table = {f: np.asarray(snap[f"table/{f}"][index]) for f in TABLE_FIELDS}
+    if "table/scale" in snap:  # the graph's coordinates are s ⊙ scale (SkillTable.scale)
+        table["scale"] = np.asarray(snap["table/scale"][index], np.float32)
+        if table["scale"].shape != (env.obs_dim,) or not np.all(np.isfinite(table["scale"]) & (table["scale"] > 0)):
+            raise ValueError(f"{name}: table/scale per seed must be {env.obs_dim} finite values > 0, got "
+                             f"{table['scale']!r}")
     if table["option_src"].shape != (w.shape[0],):
         raise ValueError(f"{name}: the skill table has {table['option_src'].shape} option slots but option_w has "
                          f"{w.shape[0]}")
@@ -129,7 +134,7 @@ def skills_digest(snapshot: str | Path | Mapping, indices: Sequence[int], config
     h = hashlib.sha1()
     for i in indices:
         table, off, w = skills_from_snapshot(snap, int(i), config)
-        for a in (*(table[f] for f in TABLE_FIELDS), off, w):
+        for a in (*(table[f] for f in TABLE_FIELDS), *([table["scale"]] if "scale" in table else []), off, w):
             a = np.ascontiguousarray(a)
             h.update(str((a.dtype, a.shape)).encode())
             h.update(a.tobytes())
@@ -141,6 +146,8 @@ def cluster_valleys(env: MultiValley, table: SkillTable) -> np.ndarray:
     without nodes): (max cluster + 1,) int32."""
     valid = np.asarray(table.node_valid)
     nodes = np.asarray(table.nodes)[valid]
+    if getattr(table, "scale", None) is not None:  # graph coordinates back to the scaled state
+        nodes = nodes / np.asarray(table.scale, np.float32)
     low, high = env.bounds
     node_valley = np.asarray(env.valley_index(low[:2] + nodes[:, :2] * (high[:2] - low[:2])))
     node_cluster = np.asarray(table.node_cluster)[valid]
@@ -223,6 +230,7 @@ def stack_skills(parts: Sequence[tuple[dict, np.ndarray, np.ndarray]], n_valleys
             option_src=jnp.asarray(_fit(t["option_src"], cap.options, -1), jnp.int32),
             option_dst=jnp.asarray(_fit(t["option_dst"], cap.options, -1), jnp.int32),
             option_valid=jnp.asarray(_fit(t["option_valid"], cap.options, False), bool),
+            scale=jnp.asarray(t["scale"], jnp.float32) if t.get("scale") is not None else None,
         ))
         offs.append(jnp.asarray(_fit(off, cap.options, 0.0), jnp.float32))
         ws.append(jnp.asarray(_fit(w, cap.options, 0.0), jnp.float32))

@@ -123,6 +123,14 @@ class MultiValley:
         high = np.array([self.high, self.high, v, v], dtype=np.float32)
         return low, high
 
+    @property
+    def graph_scale(self) -> np.ndarray:
+        """(4,) float32 factors from the [0, 1]-scaled state (`bounds`) to per-valley coordinates: positions × n/2,
+        so one valley spacing is ½ unit on every layout, as on the paper's 2 × 2 domain; velocities × 1. All ones on
+        2 × 2. The graph works in these coordinates (DevelopmentConfig.graph_scale, docs/ogahc.md)."""
+        f = self.n_valleys / 2.0
+        return np.array([f, f, 1.0, 1.0], dtype=np.float32)
+
     def valley_centre(self, valley: jax.Array) -> jax.Array:
         """(2,) centre of valley index `valley` (= i + n·j)."""
         valley = jnp.asarray(valley)

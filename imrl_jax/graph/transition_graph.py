@@ -62,3 +62,26 @@ class TransitionGraph:
         )
         pooled = sp.csr_matrix((np.ones(src.shape[0]), (src, dst)), shape=(n, n))
         return TransitionGraph(nodes=np.asarray(nodes, dtype=np.float64), counts=pooled, action_counts=per_action)
+
+
+def action_balanced(graph: TransitionGraph) -> TransitionGraph:
+    """The graph with each node's exemplar transitions reweighted so that every action present at the node carries
+    the same share: an exemplar of node v taken with action a counts N_v / (m_v · N_{v,a}) (N_v exemplars of v,
+    m_v distinct actions among them, N_{v,a} those with action a). A node keeps its total count N_v, so count-based
+    readings keep their sample sizes, and its pooled row is then the mean over its actions of the per-action rows:
+    the walk under uniformly random actions rather than under the policy that happened to gather the exemplars.
+    Counts become non-integer; `action_counts` are reweighted alike."""
+    n = graph.n_nodes
+    per = [sp.csr_matrix(c, dtype=np.float64) for c in graph.action_counts]
+    n_va = np.stack([np.asarray(c.sum(axis=1)).ravel() for c in per])  # (A, n)
+    n_v = n_va.sum(axis=0)
+    m_v = (n_va > 0).sum(axis=0)
+    if not np.allclose(n_v, np.asarray(graph.counts.sum(axis=1)).ravel()):
+        raise ValueError("action_balanced needs per-action counts that sum to the pooled counts")
+    out = []
+    for a in range(len(per)):
+        f = np.divide(n_v, m_v * n_va[a], out=np.zeros(n), where=n_va[a] > 0)
+        out.append(sp.csr_matrix(sp.diags(f) @ per[a]))
+    pooled = sp.csr_matrix(sum(out, sp.csr_matrix((n, n))))
+    return TransitionGraph(nodes=graph.nodes, counts=pooled, action_counts=tuple(out))
+

@@ -87,10 +87,14 @@ class SkillTable:
     option_src: jax.Array  # (O,) int32, source cluster (−1 for exploration and empty slots)
     option_dst: jax.Array  # (O,) int32, target cluster (−1 for exploration and empty slots)
     option_valid: jax.Array  # (O,) bool; slot 0 (exploration) is always valid
+    # (d,) float32 or None: the graph's coordinates are s ⊙ scale (the multi-valley's per-valley positions on
+    # layouts larger than 2 × 2, `MultiValley.graph_scale`); `nodes` are in those coordinates. None: the scaled
+    # state itself (every 2 × 2 and octopus table), and the same program as before the field existed.
+    scale: jax.Array | None = None
 
     @staticmethod
-    def empty(capacity_nodes: int, capacity_options: int, dim: int) -> SkillTable:
-        """A table with no nodes and only the exploration option."""
+    def empty(capacity_nodes: int, capacity_options: int, dim: int, scale=None) -> SkillTable:
+        """A table with no nodes and only the exploration option (`scale`: the graph scale it will carry)."""
         if capacity_nodes < 1 or capacity_options < 1 or dim < 1:
             raise ValueError(
                 f"capacities and dim must be positive, got capacity_nodes={capacity_nodes}, "
@@ -103,6 +107,7 @@ class SkillTable:
             option_src=jnp.full((capacity_options,), -1, jnp.int32),
             option_dst=jnp.full((capacity_options,), -1, jnp.int32),
             option_valid=jnp.zeros((capacity_options,), bool).at[EXPLORATION].set(True),
+            scale=None if scale is None else jnp.asarray(scale, jnp.float32),
         )
 
     @property
@@ -119,11 +124,16 @@ def stack(tables: Sequence[SkillTable]) -> SkillTable:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *tables)
 
 
+def to_graph(s: jax.Array, scale: jax.Array | None) -> jax.Array:
+    """A scaled state (..., d) in the graph's coordinates (s ⊙ scale; s itself for scale None)."""
+    return s if scale is None else s * scale
+
+
 def nearest_cluster(table: SkillTable, s: jax.Array) -> jax.Array:
     """Cluster of the valid node nearest to s (d,): () int32; −1 when the table has no nodes."""
     # Feature-major distances (d elementwise terms): XLA's CPU reduction over the minor axis of 4 in (N, d) was
     # ~17 µs per seed and step at N = 1 024, a sixth of a prediction-error agent step (measured in a trace).
-    d2 = ops.sq_dist(jnp.moveaxis(table.nodes, -1, 0), s)
+    d2 = ops.sq_dist(jnp.moveaxis(table.nodes, -1, 0), to_graph(s, table.scale))
     i = ops.argmin(jnp.where(table.node_valid, d2, jnp.inf))
     return jnp.where(jnp.any(table.node_valid), table.node_cluster[i], -1)
 
@@ -143,6 +153,7 @@ class FrozenNodes:
     # first), feature-major (d rows of K), then their keys (inf where a lane has fewer than K nodes), then r²(a).
     # Within r(a) of a, the nearest node is among these K (see `near_rows`).
     near: jax.Array
+    scale: jax.Array | None = None  # (d,) the table's graph scale (`SkillTable.scale`); nodes are in its coordinates
 
     @property
     def n_near(self) -> int:
@@ -201,8 +212,10 @@ def frozen_nodes(table, k: int | None = None, n_near: int = 0) -> FrozenNodes:
     if n_near < 0:
         raise ValueError(f"n_near must be >= 0, got {n_near}")
     key = (np.arange(n) * k + cluster + 1).astype(np.float32)
+    scale = getattr(table, "scale", None)
     return FrozenNodes(nodes_fm=jnp.asarray(nodes.T.copy()), valid=jnp.asarray(valid), key=jnp.asarray(key),
-                       k=jnp.float32(k), near=jnp.asarray(near_rows(nodes, valid, key, n_near)))
+                       k=jnp.float32(k), near=jnp.asarray(near_rows(nodes, valid, key, n_near)),
+                       scale=None if scale is None else jnp.asarray(scale, jnp.float32))
 
 
 def _decode(fn: FrozenNodes, key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -216,7 +229,7 @@ def _decode(fn: FrozenNodes, key: jax.Array) -> tuple[jax.Array, jax.Array]:
 def nearest_node_frozen(fn: FrozenNodes, s: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(cluster, index) of the valid node nearest to s (d,), the first among ties: () int32 each; (−1, 0) for a
     table without valid nodes. A NaN in s gives the first valid node."""
-    d2 = jnp.where(fn.valid, ops.sq_dist(fn.nodes_fm, s), jnp.inf)
+    d2 = jnp.where(fn.valid, ops.sq_dist(fn.nodes_fm, to_graph(s, fn.scale)), jnp.inf)
     m = jnp.min(d2)
     key = jnp.min(jnp.where(fn.valid & ((d2 == m) | jnp.isnan(d2)), fn.key, jnp.inf))
     return _decode(fn, key)
@@ -240,13 +253,13 @@ def near_inside(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> jax.Array:
     everywhere for r² = inf, a table with at most K nodes, even an empty one, whose a is at inf)."""
     d, kk = fn.nodes_fm.shape[0], fn.n_near
     a = row[: d * kk].reshape(d, kk)[:, 0]
-    return ops.sq_dist(a, s) <= row[-1]
+    return ops.sq_dist(a, to_graph(s, fn.scale)) <= row[-1]
 
 
 def nearest_near(fn: FrozenNodes, row: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array]:
     """`nearest_node_frozen` among the K candidates of a `near` row: the same answer wherever `near_inside`."""
     d, kk = fn.nodes_fm.shape[0], fn.n_near
-    d2 = ops.sq_dist(row[: d * kk].reshape(d, kk), s)
+    d2 = ops.sq_dist(row[: d * kk].reshape(d, kk), to_graph(s, fn.scale))
     keys = row[d * kk : d * kk + kk]
     m = ops.min_last(d2)  # jnp.min's answer, in one vectorised loop (docs/tasks.md, 2026-12-21)
     return _decode(fn, ops.min_last(jnp.where(d2 == m, keys, jnp.inf)))
@@ -352,10 +365,12 @@ def build(
     previous_slots: Mapping[tuple[int, int], int] | None = None,
     capacity_nodes: int = 512,
     capacity_options: int = 32,
+    scale=None,
 ) -> tuple[SkillTable, dict[tuple[int, int], int]]:
     """Fill a SkillTable from a discovery snapshot (numpy, host side).
 
-    nodes (n, d) scaled states; node_cluster (n,) int cluster ids ≥ 0; skills: (src, dst) cluster pairs.
+    nodes (n, d) graph nodes (scaled states, or s ⊙ scale with `scale` (d,) given: `SkillTable.scale`);
+    node_cluster (n,) int cluster ids ≥ 0; skills: (src, dst) cluster pairs.
     previous_slots maps (src, dst) -> slot from the last build: a skill that is still there keeps its slot; new
     skills take the lowest free slots ≥ 1; slots of vanished skills are freed. Returns (table, slots).
     Raises ValueError on bad input or when the capacities are too small.
@@ -418,7 +433,8 @@ def build(
     for (a, b), slot in slots.items():
         src[slot], dst[slot], ov[slot] = a, b, True
     table = SkillTable(nodes=jnp.asarray(node_arr), node_cluster=jnp.asarray(cl), node_valid=jnp.asarray(nv),
-                       option_src=jnp.asarray(src), option_dst=jnp.asarray(dst), option_valid=jnp.asarray(ov))
+                       option_src=jnp.asarray(src), option_dst=jnp.asarray(dst), option_valid=jnp.asarray(ov),
+                       scale=None if scale is None else jnp.asarray(scale, jnp.float32))
     return table, slots
 
 
