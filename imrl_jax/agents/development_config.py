@@ -62,9 +62,9 @@ class OGAHCConfig:
     # [D] (docs/ogahc.md) §3.2.2's pre-partition as the start of the agglomeration: the constrained nodes of one
     # established cluster start merged, so a cluster, once established, does not split later
     keep_cores: bool = dataclasses.field(default=False, metadata={"added": True})
-    # [D] (docs/ogahc.md) each node's exemplar transitions weighted so that every action it holds counts alike
-    # (`transition_graph.action_balanced`): the crossing probabilities of a walk under random actions, not under the
-    # skills being practised where the exemplars were gathered
+    # A variant, off (docs/graph.md): each node's exemplar transitions weighted so that every action it holds counts
+    # alike (`transition_graph.action_balanced`), the crossing probabilities of a walk under random actions rather
+    # than under the skills being practised where the exemplars were gathered; no gain in one-call clusterings
     balance_actions: bool = dataclasses.field(default=False, metadata={"added": True})
 
     def __post_init__(self):
