@@ -87,9 +87,9 @@ class SkillTable:
     option_src: jax.Array  # (O,) int32, source cluster (−1 for exploration and empty slots)
     option_dst: jax.Array  # (O,) int32, target cluster (−1 for exploration and empty slots)
     option_valid: jax.Array  # (O,) bool; slot 0 (exploration) is always valid
-    # (d,) float32 or None: the graph's coordinates are s ⊙ scale (the multi-valley's per-valley positions on
-    # layouts larger than 2 × 2, `MultiValley.graph_scale`); `nodes` are in those coordinates. None: the scaled
-    # state itself (every 2 × 2 and octopus table), and the same program as before the field existed.
+    # (d,) float32 or None: the graph's coordinates are s ⊙ scale (the multi-valley's per-valley, position-weighted
+    # graph, `DevelopmentConfig.graph_scale_vector`); `nodes` are in those coordinates. None: the scaled state itself
+    # (the octopus's tables, and a multi-valley run with all factors 1), the same program as before the field.
     scale: jax.Array | None = None
 
     @staticmethod
@@ -107,7 +107,7 @@ class SkillTable:
             option_src=jnp.full((capacity_options,), -1, jnp.int32),
             option_dst=jnp.full((capacity_options,), -1, jnp.int32),
             option_valid=jnp.zeros((capacity_options,), bool).at[EXPLORATION].set(True),
-            scale=None if scale is None else jnp.asarray(scale, jnp.float32),
+            scale=_as_scale(scale),
         )
 
     @property
@@ -122,6 +122,11 @@ class SkillTable:
 def stack(tables: Sequence[SkillTable]) -> SkillTable:
     """Stack per-seed tables of equal capacities along a new leading seed axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *tables)
+
+
+def _as_scale(scale) -> jax.Array | None:
+    """A table's graph scale as stored: None, or a float32 array."""
+    return None if scale is None else jnp.asarray(scale, jnp.float32)
 
 
 def to_graph(s: jax.Array, scale: jax.Array | None) -> jax.Array:
@@ -215,7 +220,7 @@ def frozen_nodes(table, k: int | None = None, n_near: int = 0) -> FrozenNodes:
     scale = getattr(table, "scale", None)
     return FrozenNodes(nodes_fm=jnp.asarray(nodes.T.copy()), valid=jnp.asarray(valid), key=jnp.asarray(key),
                        k=jnp.float32(k), near=jnp.asarray(near_rows(nodes, valid, key, n_near)),
-                       scale=None if scale is None else jnp.asarray(scale, jnp.float32))
+                       scale=_as_scale(scale))
 
 
 def _decode(fn: FrozenNodes, key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -434,7 +439,7 @@ def build(
         src[slot], dst[slot], ov[slot] = a, b, True
     table = SkillTable(nodes=jnp.asarray(node_arr), node_cluster=jnp.asarray(cl), node_valid=jnp.asarray(nv),
                        option_src=jnp.asarray(src), option_dst=jnp.asarray(dst), option_valid=jnp.asarray(ov),
-                       scale=None if scale is None else jnp.asarray(scale, jnp.float32))
+                       scale=_as_scale(scale))
     return table, slots
 
 
