@@ -3,7 +3,7 @@ agent; prints skills, clusters and ES generations per seed and writes the result
 metrics.npz, snapshot_<step>.npz for the task phase).
 
     .venv/bin/python experiments/paper/octopus_development.py [--seeds 0 1 ... 9] [--steps 50000]
-        [--out results/octopus_development] [--quick]
+        [--out results/octopus_development] [--quick] [--set skills.sigma_init=0.15 ...]
 
 --quick: 2 seeds × 4 000 steps (discovery every 2 000) into results/octopus_development_quick.
 Interrupted, the same command continues from --out/checkpoint.npz (written at most every 5 minutes) with the numbers
@@ -20,6 +20,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 from imrl_jax.agents.octopus_config import OctopusDevelopmentConfig  # noqa: E402
 from imrl_jax.agents.octopus_development import run_octopus_development  # noqa: E402
+from imrl_jax.config import with_overrides  # noqa: E402
 
 
 def main(argv=None):
@@ -29,6 +30,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=50_000)
     ap.add_argument("--out", default=None, help="results folder (default results/octopus_development[_quick])")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override an OctopusDevelopmentConfig value (dotted, repeatable), e.g. skills.sigma_init=1")
     args = ap.parse_args(argv)
     if args.quick:
         cfg = OctopusDevelopmentConfig(total_steps=4_000, chunk_steps=1_000, discovery_period=2_000,
@@ -37,6 +40,7 @@ def main(argv=None):
     else:
         cfg = OctopusDevelopmentConfig(total_steps=args.steps,
                                        snapshot_steps=tuple(s for s in (10_000, 30_000, 50_000) if s <= args.steps))
+    cfg = with_overrides(cfg, args.set)
     out = args.out or ("results/octopus_development_quick" if args.quick else "results/octopus_development")
     res = run_octopus_development(cfg, args.seeds, out=out)
     print(f"{'seed':>4} {'nodes':>5} {'clusters':>8} {'established':>11} {'skills':>6} {'rest skills':>11}  "

@@ -156,9 +156,10 @@ class OctopusSkillAgent:
         explore_action = jnp.where(new | (not sk.explore_hold), 2.0 * u_act - 1.0, st.explore_action)
         is_skill = option != options.EXPLORATION
         lam = st.es.children.shape[1]
+        # frozen skills (learn_skills False) run their best weights: no child is being evaluated
         theta = (jnp.where(st.es.es.generation[option] > 0, st.es.es.parents[option, 0],
                            st.es.children[option, jnp.minimum(st.es.child[option], lam - 1)])
-                 if greedy and best else skill_weights(st.es, option))
+                 if (greedy and best) or not c.learn_skills else skill_weights(st.es, option))
         action = jnp.where(is_skill, linear.policy(theta, s), explore_action)
 
         obs, env_state, _, _, _, _ = self.env.step(k_next, st.env_state, action, self.params)
@@ -192,6 +193,7 @@ class OctopusSkillAgent:
         idx = jnp.minimum(st.episodes, c.n_episodes - 1)
         record = ep_end & ~done_lane
         calls = st.skill_calls.at[idx].add((new & is_skill & ~done_lane).astype(jnp.int32))
+        arm = env_state  # the arm this step reached (the hit's arm where the episode ends at the target)
         _, rest = self.env.reset(k_next, self.params)
         env_state = jax.tree.map(lambda a, b: jnp.where(ep_end, a, b), rest, env_state)
         obs_rest = self.env.get_obs(rest).astype(jnp.float32)
@@ -208,7 +210,7 @@ class OctopusSkillAgent:
         )
         # a lane that has all its episodes idles (its state is kept as it was)
         out = jax.tree.map(lambda a, b: jnp.where(done_lane, b, a), out, st)
-        info = {"option": option, "action": action, "hit": hit, "ep_end": ep_end, "new": new}
+        info = {"option": option, "action": action, "hit": hit, "ep_end": ep_end, "new": new, "arm": arm}
         return out, info
 
     def batch_step(self, st: LaneState, tables: SkillTable):
@@ -252,9 +254,38 @@ class OctopusSkillAgent:
         return st
 
     # ------------------------------------------------------------------ Fig. 9
+    def rollout_batch(self, lanes: LaneState, tables: SkillTable, max_steps: int | None = None, best: bool = True):
+        """The greedy policy of every lane of a batch (stacked) from rest, stepped as the task phase steps them (one
+        vmapped program, the arm's batch-last path): (states EnvState stacked (T + 1, lanes), options, hit, new
+        (T, lanes)). The arm's float32 trajectories depend on how the program is fused (docs/octopus.md), so a
+        lane's greedy route is replayed in the program it was learned in; `rollout` runs one lane alone."""
+        t = max_steps or self.config.max_steps
+
+        def from_rest(st, table):
+            _, rest = self.env.reset(st.key, self.params)
+            obs = self.env.get_obs(rest).astype(jnp.float32)
+            return st.replace(env_state=rest, obs=obs, need_choice=jnp.asarray(True),
+                              ep_steps=jnp.zeros((), jnp.int32), episodes=jnp.zeros((), jnp.int32),
+                              cluster=options.nearest_cluster(table, obs)), rest
+
+        @jax.jit
+        def run(lanes, tables):
+            lanes, rest = jax.vmap(from_rest)(lanes, tables)
+
+            def body(s, _):
+                s2, info = jax.vmap(lambda a, b: self.lane_step(a, b, greedy=True, best=best))(s, tables)
+                return s2, (info["arm"], info["option"], info["hit"], info["new"])
+
+            return rest, jax.lax.scan(body, lanes, None, length=t)[1]
+
+        rest, (states, opts, hits, new) = run(lanes, tables)
+        states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), rest, states)
+        return states, np.asarray(opts), np.asarray(hits), np.asarray(new)
+
     def rollout(self, st: LaneState, table: SkillTable, max_steps: int | None = None, best: bool = True):
         """The greedy policy of one lane (unstacked) from rest: (states EnvState stacked (T + 1,), options (T,),
-        hit (T,), new (T,) an invocation starts at this step); T = max_steps (default the config's). The steps
+        hit (T,), new (T,) an invocation starts at this step); T = max_steps (default the config's). states[t] is
+        the arm after step t (at a hit, the arm that reached the target, before the restart from rest); the steps
         after the first hit belong to later episodes. best: the skills' best ES weights, else their current
         children (the policies the top level was learned with)."""
         t = max_steps or self.config.max_steps
@@ -267,7 +298,7 @@ class OctopusSkillAgent:
         def run(st):
             def body(s, _):
                 s2, info = self.lane_step(s, table, greedy=True, best=best)
-                return s2, (s2.env_state, info["option"], info["hit"], info["new"])
+                return s2, (info["arm"], info["option"], info["hit"], info["new"])
             return jax.lax.scan(body, st, None, length=t)[1]
 
         states, opts, hits, new = run(st)
