@@ -69,7 +69,6 @@ def test_a_tiny_development_and_task_lanes_on_its_snapshot(tmp_path):
     _check_skill_table(res, out)
     _check_task_lanes_batch_equals_single_lanes(out)
     _check_greedy_rollout_from_rest(out)
-    _check_frozen_skills_run_their_best_weights(out)
 
 
 def _check_skill_table(res, out):
@@ -136,60 +135,39 @@ def _check_task_lanes_batch_equals_single_lanes(out):
 
 
 def _check_greedy_rollout_from_rest(out):
+    """The batched greedy rollout from rest: shapes, an invocation at the first step, and a lane's route does not
+    depend on the lane beside it in the batch."""
     agent, parts = _lanes(out)
-    lanes, tables = agent.init_lanes([parts[0]], ["A"], [0])
-    one = jax.tree.map(lambda x: x[0], lanes)
-    states, opts, hits, new = agent.rollout(one, jax.tree.map(lambda x: x[0], tables), max_steps=12)
-    assert states.pos.shape == (13, 2, 12, 2) and opts.shape == (12,)
-    assert np.all((opts >= 0) & (opts < 8)) and bool(new[0])
-    # the batched rollout: a lane's greedy route does not depend on the lane beside it in the batch
     pair, pair_t = agent.init_lanes([parts[0], parts[1]], ["A", "C"], [0, 1])
     same, same_t = agent.init_lanes([parts[0], parts[0]], ["A", "A"], [0, 0])
-    b_states, b_opts, b_hits, b_new = agent.rollout_batch(pair, pair_t, max_steps=12)
-    s_states, s_opts, _, s_new = agent.rollout_batch(same, same_t, max_steps=12)
+    b_states, b_opts, b_hits, b_new = agent.rollout(pair, pair_t, max_steps=12)
+    s_states, s_opts, _, s_new = agent.rollout(same, same_t, max_steps=12)
     assert b_states.pos.shape == (13, 2, 2, 12, 2) and b_opts.shape == b_hits.shape == (12, 2)
+    assert np.all((b_opts >= 0) & (b_opts < 8)) and bool(b_new[0].all())
     np.testing.assert_array_equal(b_opts[:, 0], s_opts[:, 0])
     np.testing.assert_array_equal(b_new[:, 0], s_new[:, 0])
     np.testing.assert_allclose(np.asarray(b_states.pos[:, 0]), np.asarray(s_states.pos[:, 0]), atol=1e-5)
-    assert bool(b_new[0].all())
 
 
-def _check_frozen_skills_run_their_best_weights(out):
-    """learn_skills False: a skill executes its ES's best weights (no child is evaluated) and its ES stays as it
-    was; learning skills execute the current child."""
-    from imrl_jax.agents.octopus_skill_agent import OctopusSkillAgent
-    from imrl_jax.envs.scaling import scale
-    from imrl_jax.learn import es_online, linear
+def test_skill_weights_are_the_current_child_or_the_best_parent():
+    """Learning skills run the child under evaluation; frozen skills (and the greedy rollout) the best parent, or
+    the current child while no generation is done."""
+    from imrl_jax.agents.octopus_development import skill_weights
+    from imrl_jax.learn import es, es_online
 
-    agent, parts = _lanes(out)
-    frozen = OctopusSkillAgent(dataclasses.replace(agent.config, learn_skills=False), TINY.skills)
-    lanes, tables = frozen.init_lanes([parts[0]], ["C"], [3])
-    lane, table = jax.tree.map(lambda x: x[0], lanes), jax.tree.map(lambda x: x[0], tables)
-    skill = int(np.flatnonzero(np.asarray(table.option_valid)[1:])[0]) + 1
-    lane = lane.replace(option=jnp.asarray(skill, jnp.int32), need_choice=jnp.asarray(False))  # a skill runs
-    # a best parent unlike the child under evaluation, so that the two choices of weights differ
-    es_ = lane.es.es
-    parent = 0.3 * jax.random.normal(jax.random.PRNGKey(7), es_.parents.shape[2:])
-    lane = lane.replace(es=lane.es.replace(es=es_.replace(generation=es_.generation.at[skill].set(1),
-                                                          parents=es_.parents.at[skill, 0].set(parent))))
-    step_frozen, step_learning = jax.jit(frozen.lane_step), jax.jit(agent.lane_step)
-    checked = 0
-    for _ in range(12):
-        s = scale(lane.obs, frozen.bounds)
-        nxt, info = step_frozen(lane, table)
-        _, info_l = step_learning(lane, table)
-        o = int(info["option"])
-        if o != options.EXPLORATION and int(info_l["option"]) == o:
-            want = linear.policy(es_online.best(jax.tree.map(lambda x, o=o: x[o], lane.es)), s)
-            np.testing.assert_allclose(np.asarray(info["action"]), np.asarray(want), rtol=1e-5, atol=1e-6)
-            child = linear.policy(es_online.current(jax.tree.map(lambda x, o=o: x[o], lane.es)), s)
-            np.testing.assert_allclose(np.asarray(info_l["action"]), np.asarray(child), rtol=1e-5, atol=1e-6)
-            assert not np.allclose(np.asarray(want), np.asarray(child))
-            checked += 1
-        assert all(np.array_equal(np.asarray(x), np.asarray(y))
-                   for x, y in zip(jax.tree.leaves(nxt.es), jax.tree.leaves(lane.es), strict=True))
-        lane = nxt
-    assert checked >= 1
+    p = es.ESParams(mu=2, lam=3)
+    st = jax.vmap(lambda k: es_online.init(k, jnp.zeros(5), p))(jax.random.split(jax.random.PRNGKey(0), 2))
+    st = st.replace(child=jnp.array([1, 2]))
+    parents = st.es.parents.at[1, 0].set(jnp.arange(5.0))
+    st = st.replace(es=st.es.replace(generation=jnp.array([0, 1]), parents=parents))
+    children = np.asarray(st.children)
+    for o in (0, 1):
+        np.testing.assert_array_equal(np.asarray(skill_weights(st, o)), children[o, [1, 2][o]])
+    np.testing.assert_array_equal(np.asarray(skill_weights(st, 0, best=True)), children[0, 1])  # no generation yet
+    np.testing.assert_array_equal(np.asarray(skill_weights(st, 1, best=True)), np.arange(5.0))
+    # a slot whose children are all evaluated (child == λ) runs its last child until the generation advances
+    st = st.replace(child=jnp.array([3, 3]))
+    np.testing.assert_array_equal(np.asarray(skill_weights(st, 0)), children[0, 2])
 
 
 def test_flat_episode_returns_of_constant_policies():

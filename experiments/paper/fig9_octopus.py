@@ -98,7 +98,7 @@ def main(argv=None):
     # the greedy policy (ε = 0) from rest in the program the lanes were learned in: the skills' best weights, then,
     # without the consolidation, the children the top level was learned with where the best weights miss C
     tries = [True] if args.top_episodes else [True, False]
-    rolled = {b: agent.rollout_batch(lanes, tables, args.max_steps, best=b) for b in tries}
+    rolled = {b: agent.rollout(lanes, tables, args.max_steps, best=b) for b in tries}
     runs = []
     for i, seed in enumerate(c_seeds):
         lane, table = jax.tree.map(lambda x, i=i: x[i], lanes), jax.tree.map(lambda x, i=i: x[i], tables)

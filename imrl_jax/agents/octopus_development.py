@@ -118,10 +118,14 @@ def choose(table: SkillTable, top_w, s_scaled, cluster, u, epsilon):
     return qlearning.epsilon_greedy_u(u, linear.q_values(top_w, s_scaled), epsilon, avail), avail
 
 
-def skill_weights(es_all: es_online.OnlineESState, option) -> jax.Array:
-    """(n,) the weights the option's ES evaluates now (the current child of slot `option`)."""
+def skill_weights(es_all: es_online.OnlineESState, option, best: bool = False) -> jax.Array:
+    """(n,) the weights slot `option` runs: the child its ES evaluates now, or with `best` its best parent (the
+    current child while no generation is done). `es_all` is stacked over slots."""
     lam = es_all.children.shape[1]
-    return es_all.children[option, jnp.minimum(es_all.child[option], lam - 1)]
+    child = es_all.children[option, jnp.minimum(es_all.child[option], lam - 1)]
+    if not best:
+        return child
+    return jnp.where(es_all.es.generation[option] > 0, es_all.es.parents[option, 0], child)
 
 
 class OctopusDevelopment:

@@ -5,13 +5,13 @@ state: reward −0.01 per step, +100 when the target lies inside the arm (the ep
 Its top level is a fresh linear Q(s, o) over the scaled state plus a bias (§4.2.2's form), learned by SMDP
 Q-learning on the external reward with the normalised step; ε-greedy over the skills available in the cluster of
 s, the exploration option where none is [D]. The skill table is frozen (no discovery, no motivation); the skills
-keep learning from their pseudo-reward by their online ES (§4.2.3). An episode that ends while a skill runs drops
-that execution (no evaluation) [D].
+keep learning from their pseudo-reward by their online ES (§4.2.3); with `learn_skills=False` they are frozen
+and run their best weights. An episode that ends while a skill runs drops that execution (no evaluation) [D].
 
     agent = OctopusSkillAgent(config)
     lanes = agent.init_lanes(parts, targets, seeds)      # parts: per lane (table, es state) from `lane_parts`
     lanes = agent.run_chunk(lanes, tables)               # jit(lax.scan(vmap(lane_step))), ES advances batched
-    agent.rollout(part, target)                          # Fig. 9: the greedy policy from rest
+    agent.rollout(lanes, tables)                         # Fig. 9: the greedy policy from rest, as one batch
 
 The lane step is vmapped over lanes inside the scan (as the development's), and the arm's parameters are shared
 (developmental mode); each lane's target is tested with `OctopusArm.target_inside`, so the step keeps the arm's
@@ -155,11 +155,8 @@ class OctopusSkillAgent:
         n_steps = jnp.where(new, 0, st.option_steps) + 1
         explore_action = jnp.where(new | (not sk.explore_hold), 2.0 * u_act - 1.0, st.explore_action)
         is_skill = option != options.EXPLORATION
-        lam = st.es.children.shape[1]
         # frozen skills (learn_skills False) run their best weights: no child is being evaluated
-        theta = (jnp.where(st.es.es.generation[option] > 0, st.es.es.parents[option, 0],
-                           st.es.children[option, jnp.minimum(st.es.child[option], lam - 1)])
-                 if (greedy and best) or not c.learn_skills else skill_weights(st.es, option))
+        theta = skill_weights(st.es, option, best=(greedy and best) or not c.learn_skills)
         action = jnp.where(is_skill, linear.policy(theta, s), explore_action)
 
         obs, env_state, _, _, _, _ = self.env.step(k_next, st.env_state, action, self.params)
@@ -254,11 +251,14 @@ class OctopusSkillAgent:
         return st
 
     # ------------------------------------------------------------------ Fig. 9
-    def rollout_batch(self, lanes: LaneState, tables: SkillTable, max_steps: int | None = None, best: bool = True):
+    def rollout(self, lanes: LaneState, tables: SkillTable, max_steps: int | None = None, best: bool = True):
         """The greedy policy of every lane of a batch (stacked) from rest, stepped as the task phase steps them (one
         vmapped program, the arm's batch-last path): (states EnvState stacked (T + 1, lanes), options, hit, new
-        (T, lanes)). The arm's float32 trajectories depend on how the program is fused (docs/octopus.md), so a
-        lane's greedy route is replayed in the program it was learned in; `rollout` runs one lane alone."""
+        (T, lanes)); states[t] is the arm after step t (at a hit, the arm that reached the target, before the
+        restart from rest), and the steps after a lane's first hit belong to later episodes. best: the skills' best
+        ES weights, else their current children (the policies the top level was learned with). The arm's float32
+        trajectories depend on how the program is fused (docs/octopus.md), so a lane's greedy route is replayed in
+        the program it was learned in; for one lane, pass a batch of one."""
         t = max_steps or self.config.max_steps
 
         def from_rest(st, table):
@@ -279,29 +279,6 @@ class OctopusSkillAgent:
             return rest, jax.lax.scan(body, lanes, None, length=t)[1]
 
         rest, (states, opts, hits, new) = run(lanes, tables)
-        states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), rest, states)
-        return states, np.asarray(opts), np.asarray(hits), np.asarray(new)
-
-    def rollout(self, st: LaneState, table: SkillTable, max_steps: int | None = None, best: bool = True):
-        """The greedy policy of one lane (unstacked) from rest: (states EnvState stacked (T + 1,), options (T,),
-        hit (T,), new (T,) an invocation starts at this step); T = max_steps (default the config's). states[t] is
-        the arm after step t (at a hit, the arm that reached the target, before the restart from rest); the steps
-        after the first hit belong to later episodes. best: the skills' best ES weights, else their current
-        children (the policies the top level was learned with)."""
-        t = max_steps or self.config.max_steps
-        _, rest = self.env.reset(st.key, self.params)
-        st = st.replace(env_state=rest, obs=self.env.get_obs(rest).astype(jnp.float32), need_choice=jnp.asarray(True),
-                        ep_steps=jnp.zeros((), jnp.int32), episodes=jnp.zeros((), jnp.int32))
-        st = st.replace(cluster=options.nearest_cluster(table, st.obs))
-
-        @jax.jit
-        def run(st):
-            def body(s, _):
-                s2, info = self.lane_step(s, table, greedy=True, best=best)
-                return s2, (info["arm"], info["option"], info["hit"], info["new"])
-            return jax.lax.scan(body, st, None, length=t)[1]
-
-        states, opts, hits, new = run(st)
         states = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), rest, states)
         return states, np.asarray(opts), np.asarray(hits), np.asarray(new)
 
